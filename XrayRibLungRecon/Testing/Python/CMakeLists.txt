@@ -1,0 +1,2 @@
+#-----------------------------------------------------------------------------
+slicer_add_python_unittest(SCRIPT XrayRibLungReconModuleTest.py)

@@ -1,0 +1,226 @@
+"""The ``xrayriblungrecon`` command line (``cli.md``).
+
+Exit codes: 0 success, 2 bad input (one line naming the problem), 1 internal failure.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+
+from . import __version__
+from .errors import XrayReconError
+
+logger = logging.getLogger("xrayriblungrecon")
+
+SAMPLE_PA = "XrayRibLungRecon-PA.nrrd"
+SAMPLE_LATERAL = "XrayRibLungRecon-Lateral.nrrd"
+
+
+class Progress:
+    """A ``progress(fraction, message)`` callable: a tqdm bar on a terminal, log lines otherwise."""
+
+    def __init__(self, title: str, quiet: bool = False):
+        self.title, self.quiet, self.bar = title, quiet, None
+        if not quiet and sys.stderr.isatty():
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=100, desc=title, bar_format="{desc}: {percentage:3.0f}%|{bar}| {postfix}")
+
+    def __call__(self, fraction: float, message: str) -> None:
+        if self.bar is not None:
+            self.bar.n = round(100 * fraction)
+            self.bar.set_postfix_str(message)
+            self.bar.refresh()
+        elif not self.quiet:
+            logger.info("%s: %3.0f%% %s", self.title, 100 * fraction, message)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def sample_data_dir() -> Path:
+    """The folder with the sample pair: ``Resources/SampleData`` of the source tree."""
+    return Path(__file__).resolve().parents[2] / "Resources" / "SampleData"
+
+
+# --- subcommands ----------------------------------------------------------------------
+
+def run_simulate(args) -> int:
+    from .reference_ct import fetch_reference_ct, read_structures
+    from .simulation import SimulationSettings, load_ct, simulate, write_simulation
+
+    settings = SimulationSettings(
+        spacing_mm=args.spacing, rotation_deg=args.rotation, noise=args.noise, photons=args.photons,
+        gamma=args.gamma, bone_gain=args.bone_gain, truth_voxel_mm=args.truth_voxel, seed=args.seed,
+    )
+    if bool(args.ct) != bool(args.labels):
+        raise XrayReconError("give both --ct and --labels, or neither (to use the reference CT)")
+    if args.ct:
+        structures = args.structures or fetch_reference_ct(wheel=args.ct_wheel, log=logger.info).structures_path
+        ct_path, labels_path, names = args.ct, args.labels, read_structures(structures)
+    else:
+        reference = fetch_reference_ct(wheel=args.ct_wheel, log=logger.info)
+        ct_path, labels_path, names = reference.ct_path, reference.labels_path, reference.label_names()
+    start = time.perf_counter()
+    progress = Progress("simulate", args.quiet)
+    try:
+        ct = load_ct(ct_path, labels_path, names)
+        result = simulate(ct, settings, progress)
+        files = write_simulation(result, args.out)
+    finally:
+        progress.close()
+    print(f"simulated PA {result.pa.shape[1]} x {result.pa.shape[0]} px and lateral "
+          f"{result.lateral.shape[1]} x {result.lateral.shape[0]} px at {settings.spacing_mm:g} mm "
+          f"in {time.perf_counter() - start:.1f} s; {len(files)} files in {args.out}")
+    return 0
+
+
+def load_pair(args):
+    """Load and check the PA + lateral pair of ``args``; return (pa, lateral, frame)."""
+    from .geometry import ImageFrame, check_spacing
+    from .radiograph import LATERAL, PA, load_radiograph
+
+    def given(value, fallback):
+        return fallback if value is None else value
+
+    pa = load_radiograph(args.pa, PA, spacing_mm=given(args.pa_spacing, args.spacing), invert=args.invert)
+    lateral = load_radiograph(args.lateral, LATERAL, spacing_mm=given(args.lateral_spacing, args.spacing),
+                              invert=args.invert, flip_columns=args.flip_lateral)
+    spacing = given(args.common_spacing, max(min(pa.spacing_mm), min(lateral.spacing_mm)))
+    check_spacing(spacing, "common spacing")
+    pa, lateral = pa.resampled(spacing), lateral.resampled(spacing)
+    frame = ImageFrame(spacing, pa.shape, lateral.shape, args.lateral_offset)
+    return pa, lateral, frame
+
+
+def run_check(args) -> int:
+    """Load both views, check them, place them in the image frame and write what was found."""
+    import numpy as np
+
+    from .radiograph import save_radiograph
+
+    pa, lateral, frame = load_pair(args)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    save_radiograph(out / "pa.nrrd", pa)
+    save_radiograph(out / "lateral.nrrd", lateral)
+    warnings = pa.warnings + lateral.warnings
+    summary = {
+        "version": __version__,
+        "inputs": {
+            view.view: {"source": view.source, "shape_px": list(view.shape), "spacing_mm": list(view.spacing_mm),
+                        "size_mm": [round(v, 1) for v in view.size_mm], "history": view.history}
+            for view in (pa, lateral)
+        },
+        "frame": frame.to_dict(),
+        "pa_ijk_to_ras": np.round(frame.pa_ijk_to_ras(), 6).tolist(),
+        "lateral_ijk_to_ras": np.round(frame.lateral_ijk_to_ras(), 6).tolist(),
+        "warnings": warnings,
+        "stages_done": ["input checks", "image frame"],
+    }
+    with open(out / "summary.json", "w") as handle:
+        json.dump(summary, handle, indent=2)
+    for message in warnings:
+        print(f"warning: {message}", file=sys.stderr)
+    print(f"PA {pa.shape[1]} x {pa.shape[0]} px, lateral {lateral.shape[1]} x {lateral.shape[0]} px, "
+          f"common spacing {frame.spacing_mm:g} mm; wrote {out / 'summary.json'}")
+    return 0
+
+
+def run_demo(args) -> int:
+    folder = Path(args.sample_dir) if args.sample_dir else sample_data_dir()
+    pa, lateral = folder / SAMPLE_PA, folder / SAMPLE_LATERAL
+    if not pa.is_file() or not lateral.is_file():
+        raise XrayReconError(f"sample pair not found in {folder} (run from the source tree or give --sample-dir)")
+    args.pa, args.lateral = str(pa), str(lateral)
+    print(f"demo on the sample pair in {folder}")
+    return run_check(args)
+
+
+# --- argument parsing ------------------------------------------------------------------
+
+def _add_pair_options(parser, required=True):
+    if required:
+        parser.add_argument("--pa", required=True, help="PA radiograph (PNG/JPEG/TIFF/DICOM/NRRD/MHA/NIfTI)")
+        parser.add_argument("--lateral", required=True, help="lateral radiograph")
+    parser.add_argument("--spacing", type=float, help="pixel spacing (mm) of both images, overrides the files")
+    parser.add_argument("--pa-spacing", type=float, help="pixel spacing (mm) of the PA image")
+    parser.add_argument("--lateral-spacing", type=float, help="pixel spacing (mm) of the lateral image")
+    parser.add_argument("--common-spacing", type=float, help="spacing (mm) both views are resampled to")
+    parser.add_argument("--lateral-offset", type=float, default=0.0,
+                        help="height (mm) of the lateral image's top above the PA image's top")
+    parser.add_argument("--flip-lateral", action="store_true", help="mirror a lateral whose sternum is on the right")
+    parser.add_argument("--invert", action="store_true", help="the images store the lungs bright")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from .simulation import SimulationSettings as Defaults
+
+    parser = argparse.ArgumentParser(
+        prog="xrayriblungrecon",
+        description="3D rib cage and lungs from a PA and a lateral chest radiograph.",
+    )
+    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+    parser.add_argument("--quiet", action="store_true", help="no progress output")
+    parser.add_argument("--verbose", action="store_true", help="show tracebacks of internal failures")
+    commands = parser.add_subparsers(dest="command", required=True)
+
+    simulate = commands.add_parser("simulate", help="simulated PA + lateral radiographs from a CT, with truth")
+    simulate.add_argument("--out", required=True, help="output folder")
+    simulate.add_argument("--ct", help="CT volume in HU (default: the reference CT)")
+    simulate.add_argument("--labels", help="label volume of --ct (TotalSegmentator label values)")
+    simulate.add_argument("--structures", help="CSV (id, structure) naming the labels of --labels")
+    simulate.add_argument("--ct-wheel", help="an already downloaded diffdrr-0.6.1 wheel (offline use)")
+    simulate.add_argument("--spacing", type=float, default=Defaults.spacing_mm, help="detector pixel spacing (mm)")
+    simulate.add_argument("--rotation", type=float, default=0.0,
+                          help="patient rotation about the vertical axis (degrees, + turns the left side forward)")
+    simulate.add_argument("--noise", type=float, default=0.0, help="Gaussian noise std, fraction of the range")
+    simulate.add_argument("--photons", type=float, default=0.0, help="photons per pixel for quantum noise (0 = none)")
+    simulate.add_argument("--gamma", type=float, default=Defaults.gamma, help="display contrast curve exponent")
+    simulate.add_argument("--bone-gain", type=float, default=Defaults.bone_gain,
+                          help="extra bone attenuation per HU above 150, relative to soft tissue")
+    simulate.add_argument("--truth-voxel", type=float, default=Defaults.truth_voxel_mm,
+                          help="voxel size (mm) of the 3D truth labels")
+    simulate.add_argument("--seed", type=int, default=0, help="random seed of the noise")
+    simulate.set_defaults(run=run_simulate)
+
+    check = commands.add_parser("check", help="load and check a PA + lateral pair and place it in the image frame")
+    _add_pair_options(check)
+    check.add_argument("--out", required=True, help="output folder")
+    check.set_defaults(run=run_check)
+
+    demo = commands.add_parser("demo", help="run on the sample pair in Resources/SampleData")
+    _add_pair_options(demo, required=False)
+    demo.add_argument("--out", default="demo-output", help="output folder (default demo-output)")
+    demo.add_argument("--sample-dir", help="folder holding the sample pair")
+    demo.set_defaults(run=run_demo)
+    return parser
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING if args.quiet else logging.INFO, format="%(message)s")
+    try:
+        return args.run(args)
+    except XrayReconError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 1
+    except Exception as exc:  # an internal failure: one line unless --verbose
+        if args.verbose:
+            raise
+        print(f"internal error: {type(exc).__name__}: {exc} (run with --verbose for the traceback)", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

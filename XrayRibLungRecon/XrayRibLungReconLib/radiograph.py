@@ -1,0 +1,374 @@
+"""Radiograph input: one type for PA and lateral images from any common file format.
+
+``load_radiograph`` reads PNG/JPEG/TIFF (8 or 16 bit, colour to grey), DICOM CR/DX
+(spacing from ``PixelSpacing`` or ``ImagerPixelSpacing``, ``PatientOrientation``
+applied, ``MONOCHROME1`` shown with bone bright) and NRRD/MHA/NIfTI (2D, or 3D with
+one slice). Every image comes out in the convention of ``geometry.md``: lungs dark,
+bone bright, rows toward the feet, PA columns toward the patient's left and lateral
+columns toward the back.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from .errors import InputImageError, SpacingError
+from .geometry import check_spacing, resample_image
+
+logger = logging.getLogger(__name__)
+
+PA = "PA"
+LATERAL = "lateral"
+VIEWS = (PA, LATERAL)
+MIN_SIZE_PX = 64
+DEFAULT_SPACING_MM = 1.0
+
+RASTER_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
+DICOM_SUFFIXES = (".dcm", ".dicom", ".ima", "")
+VOLUME_SUFFIXES = (".nrrd", ".nhdr", ".mha", ".mhd", ".nii", ".nii.gz")
+
+# The patient direction each image axis must point to (geometry.md):
+# (direction of increasing column, direction of increasing row).
+EXPECTED_ORIENTATION = {PA: ("L", "F"), LATERAL: ("P", "F")}
+OPPOSITE = {"L": "R", "R": "L", "A": "P", "P": "A", "H": "F", "F": "H"}
+
+
+@dataclass
+class Radiograph:
+    """A projection radiograph in the project's convention.
+
+    ``pixels`` is float32 (rows, columns), brighter = more attenuation;
+    ``spacing_mm`` is (row spacing, column spacing); ``view`` is ``"PA"`` or
+    ``"lateral"``; ``source`` says where it came from; ``history`` lists what was
+    done to it on the way in (flips, inversion) and ``warnings`` what the user
+    should know (e.g. a spacing that was guessed).
+    """
+
+    pixels: np.ndarray
+    spacing_mm: tuple[float, float]
+    view: str
+    source: str = ""
+    history: list[str] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
+
+    def __post_init__(self):
+        self.view = normalize_view(self.view)
+        self.spacing_mm = tuple(np.broadcast_to(check_spacing(self.spacing_mm, f"{self.view} pixel spacing"), (2,)))
+        self.pixels = np.asarray(self.pixels, dtype=np.float32)
+        check_pixels(self.pixels, self.source or f"{self.view} image")
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.pixels.shape
+
+    @property
+    def size_mm(self) -> tuple[float, float]:
+        """Physical (height, width) in mm."""
+        return (self.shape[0] * self.spacing_mm[0], self.shape[1] * self.spacing_mm[1])
+
+    def resampled(self, spacing_mm: float) -> Radiograph:
+        """A copy resampled to an isotropic ``spacing_mm`` (top-left edge kept)."""
+        pixels = resample_image(self.pixels, self.spacing_mm, (spacing_mm, spacing_mm))
+        history = self.history + [f"resampled from {self.spacing_mm} to {spacing_mm:g} mm"]
+        try:
+            return replace(self, pixels=pixels, spacing_mm=(spacing_mm, spacing_mm), history=history,
+                           warnings=list(self.warnings))
+        except InputImageError as exc:
+            raise InputImageError(f"after resampling to {spacing_mm:g} mm: {exc}") from exc
+
+
+def normalize_view(view: str) -> str:
+    """``"PA"`` or ``"lateral"`` from any common spelling (pa, AP, lat, LATERAL...)."""
+    key = str(view).strip().lower()
+    if key in ("pa", "ap", "frontal"):
+        return PA
+    if key in ("lateral", "lat", "ll", "rl", "side"):
+        return LATERAL
+    raise InputImageError(f"unknown view {view!r}: use 'PA' or 'lateral'")
+
+
+def check_pixels(pixels: np.ndarray, name: str) -> None:
+    """Raise ``InputImageError`` if ``pixels`` is not a usable 2D radiograph."""
+    if pixels.ndim != 2:
+        raise InputImageError(f"{name}: expected a 2D image, got an array of shape {pixels.shape}")
+    if min(pixels.shape) < MIN_SIZE_PX:
+        raise InputImageError(
+            f"{name}: image is {pixels.shape[1]} x {pixels.shape[0]} px, smaller than {MIN_SIZE_PX} px"
+        )
+    finite = np.isfinite(pixels)
+    if not finite.all():
+        raise InputImageError(f"{name}: {int((~finite).sum())} pixels are NaN or infinite")
+    if float(pixels.max()) == float(pixels.min()):
+        raise InputImageError(f"{name}: image is constant (every pixel is {float(pixels.min()):g})")
+
+
+def load_radiograph(path, view: str, spacing_mm=None, invert: bool = False, flip_columns: bool = False) -> Radiograph:
+    """Read a radiograph file into a ``Radiograph`` of the given ``view``.
+
+    ``spacing_mm`` (a number or (row, col)) overrides the file's spacing; without it
+    and without spacing in the file, 1 mm is used with a warning. ``invert`` says the
+    file stores the lungs bright (MONOCHROME1 exported without inversion);
+    ``flip_columns`` mirrors the image left-right (e.g. a lateral with the sternum on
+    the right).
+    """
+    view = normalize_view(view)
+    path = os.fspath(path)
+    if not os.path.exists(path):
+        raise InputImageError(f"{view} image file not found: {path}")
+    if os.path.isdir(path):
+        raise InputImageError(f"{view} image path is a folder, not a file: {path}")
+    reader = _reader_for(path)
+    try:
+        pixels, file_spacing, history, orientation = reader(path)
+    except InputImageError:
+        raise
+    except Exception as exc:  # any decoder failure: name the file and the reason
+        raise InputImageError(f"cannot read {view} image {path}: {exc}") from exc
+    warnings = []
+    pixels, flips = apply_patient_orientation(pixels, orientation, view, path)
+    history += flips
+    if file_spacing is not None and any(step.startswith("transposed") for step in flips):
+        file_spacing = tuple(file_spacing)[::-1]
+    spacing = _choose_spacing(spacing_mm, file_spacing, view, path, warnings)
+    if invert:
+        pixels = float(pixels.max()) + float(pixels.min()) - pixels
+        history.append("inverted (lungs were stored bright)")
+    if flip_columns:
+        pixels = pixels[:, ::-1]
+        history.append("mirrored left-right on request")
+    radiograph = Radiograph(np.ascontiguousarray(pixels, dtype=np.float32), spacing, view, path, history, warnings)
+    for message in warnings:
+        logger.warning(message)
+    return radiograph
+
+
+def _choose_spacing(override, file_spacing, view, path, warnings) -> tuple[float, float]:
+    if override is not None:
+        return tuple(np.broadcast_to(check_spacing(override, f"{view} pixel spacing"), (2,)))
+    if file_spacing is not None:
+        return tuple(np.broadcast_to(check_spacing(file_spacing, f"{view} pixel spacing in {path}"), (2,)))
+    warnings.append(
+        f"{view} image {os.path.basename(path)} has no pixel spacing; using {DEFAULT_SPACING_MM:g} mm "
+        "(give the real spacing with --spacing for correct sizes in mm)"
+    )
+    return (DEFAULT_SPACING_MM, DEFAULT_SPACING_MM)
+
+
+def _reader_for(path: str):
+    lower = path.lower()
+    if lower.endswith(RASTER_SUFFIXES):
+        return _read_raster
+    if lower.endswith(VOLUME_SUFFIXES):
+        return _read_itk_image
+    with open(path, "rb") as handle:
+        head = handle.read(132)
+    if head[128:132] == b"DICM" or lower.endswith(DICOM_SUFFIXES[:-1]):
+        return _read_dicom
+    if head.startswith(b"\x89PNG") or head[:3] == b"\xff\xd8\xff" or head[:4] in (b"II*\x00", b"MM\x00*"):
+        return _read_raster
+    raise InputImageError(
+        f"cannot read {path}: unknown file type (use PNG, JPEG, TIFF, DICOM, NRRD, MHA or NIfTI)"
+    )
+
+
+def _to_grey(array: np.ndarray) -> tuple[np.ndarray, list[str]]:
+    if array.ndim == 3 and array.shape[2] in (3, 4):
+        rgb = array[..., :3].astype(np.float32)
+        return rgb @ np.array([0.299, 0.587, 0.114], np.float32), ["colour converted to grey (luma)"]
+    if array.ndim == 3 and array.shape[2] == 2:  # grey + alpha
+        return array[..., 0].astype(np.float32), []
+    return array.astype(np.float32), []
+
+
+def _read_raster(path: str):
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with Image.open(path) as image:
+            image.load()
+            if image.mode == "P":
+                image = image.convert("RGB")
+            array = np.array(image)
+    except UnidentifiedImageError as exc:
+        raise InputImageError(f"cannot read {path}: not a valid image file") from exc
+    pixels, history = _to_grey(array)
+    return pixels, None, history, None
+
+
+def _read_itk_image(path: str):
+    import SimpleITK as sitk
+
+    try:
+        image = sitk.ReadImage(path)
+    except RuntimeError as exc:
+        raise InputImageError(f"cannot read {path}: {str(exc).strip().splitlines()[-1]}") from exc
+    history = []
+    if image.GetNumberOfComponentsPerPixel() > 1:
+        array = sitk.GetArrayFromImage(image)
+        pixels, history = _to_grey(array.reshape(array.shape[-3:] if array.ndim == 4 else array.shape))
+        if pixels.ndim == 3:
+            raise InputImageError(f"{path}: a multi-slice colour volume is not a radiograph")
+        return pixels, image.GetSpacing()[:2][::-1], history, None
+    size = image.GetSize()
+    if image.GetDimension() == 2:
+        return sitk.GetArrayFromImage(image).astype(np.float32), image.GetSpacing()[::-1], history, None
+    if image.GetDimension() != 3:
+        raise InputImageError(f"{path}: a {image.GetDimension()}D image is not a radiograph")
+    thin = [axis for axis in range(3) if size[axis] == 1]
+    if not thin:
+        raise InputImageError(
+            f"{path}: a 3D volume with {size[2]} slices of {size[0]} x {size[1]} px; "
+            "a radiograph must be 2D or have exactly one slice"
+        )
+    normal = thin[-1]
+    in_plane = [axis for axis in range(3) if axis != normal]  # ITK axes (x, y) in plane: columns, rows
+    array = np.squeeze(sitk.GetArrayFromImage(image), axis=2 - normal).astype(np.float32)
+    spacing = image.GetSpacing()
+    direction = np.array(image.GetDirection()).reshape(3, 3)
+    orientation = tuple(_lps_letter(direction[:, axis]) for axis in in_plane)
+    if not {letter for letter in orientation} & {"H", "F"}:
+        orientation = None  # an axial slice (e.g. the default direction) says nothing about the view
+    history.append(f"one slice of a 3D volume (ITK axis {normal} dropped)")
+    return array, (spacing[in_plane[1]], spacing[in_plane[0]]), history, orientation
+
+
+def _lps_letter(vector) -> str:
+    """The patient direction (L, P, H / R, A, F) a unit vector in LPS points to most."""
+    axis = int(np.argmax(np.abs(vector)))
+    positive = "LPH"[axis]
+    return positive if vector[axis] > 0 else OPPOSITE[positive]
+
+
+def _read_dicom(path: str):
+    import SimpleITK as sitk
+
+    reader = sitk.ImageFileReader()
+    reader.SetFileName(path)
+    try:
+        reader.ReadImageInformation()
+        image = reader.Execute()
+    except RuntimeError as exc:
+        raise InputImageError(f"cannot read DICOM file {path}: {str(exc).strip().splitlines()[-1]}") from exc
+
+    def tag(key):
+        return reader.GetMetaData(key).strip() if reader.HasMetaDataKey(key) else ""
+
+    array = sitk.GetArrayFromImage(image)
+    if array.ndim == 3 and image.GetNumberOfComponentsPerPixel() == 1:
+        if array.shape[0] != 1:
+            raise InputImageError(f"{path}: DICOM with {array.shape[0]} frames; a radiograph must have one")
+        array = array[0]
+    elif array.ndim == 4:
+        array = array[0]
+    pixels, history = _to_grey(array)
+    spacing = None
+    for key, name in (("0028|0030", "PixelSpacing"), ("0018|1164", "ImagerPixelSpacing")):
+        text = tag(key)
+        if text:
+            try:
+                values = [float(v) for v in text.replace(",", "\\").split("\\") if v.strip()]
+            except ValueError as exc:
+                raise SpacingError(f"{path}: {name} {text!r} is not a number") from exc
+            spacing = check_spacing(values[:2], f"DICOM {name} in {path}")
+            history.append(f"spacing from DICOM {name} {tuple(spacing)} mm")
+            break
+    if tag("0028|0004").upper() == "MONOCHROME1":
+        # SimpleITK (GDCM) already maps MONOCHROME1 to bone-bright values.
+        history.append("MONOCHROME1: shown with bone bright")
+    orientation = None
+    text = tag("0020|0020")
+    if text:
+        parts = [p.strip().upper() for p in text.split("\\")]
+        if len(parts) == 2 and all(parts):
+            orientation = tuple(parts)
+    return pixels, spacing, history, orientation
+
+
+def apply_patient_orientation(pixels, orientation, view, path=""):
+    """Flip/transpose ``pixels`` so that they follow ``EXPECTED_ORIENTATION[view]``.
+
+    ``orientation`` is (direction of increasing column, direction of increasing
+    row) as in DICOM ``PatientOrientation`` (e.g. ``("L", "F")``), or ``None``.
+    Raises ``InputImageError`` when the orientation says the image is of the other
+    view (a lateral given as PA).
+    """
+    if orientation is None:
+        return pixels, []
+    col_dir, row_dir = (part[0] for part in orientation)
+    expected_col, expected_row = EXPECTED_ORIENTATION[view]
+    history = []
+    lateral_axis = {"A", "P"}
+    frontal_axis = {"L", "R"}
+    if {col_dir, row_dir} <= {"H", "F", "L", "R", "A", "P"} and col_dir in ("H", "F"):
+        pixels = pixels.T
+        col_dir, row_dir = row_dir, col_dir
+        history.append("transposed (PatientOrientation has rows across the body)")
+    wrong = lateral_axis if view == PA else frontal_axis
+    if col_dir in wrong:
+        other = LATERAL if view == PA else PA
+        text = "\\".join(orientation)
+        raise InputImageError(
+            f"{path}: PatientOrientation {text} is that of a {other} image, "
+            f"but it was given as the {view} image"
+        )
+    if col_dir == OPPOSITE.get(expected_col):
+        pixels = pixels[:, ::-1]
+        history.append(f"columns flipped (PatientOrientation column direction {col_dir})")
+    if row_dir == OPPOSITE.get(expected_row):
+        pixels = pixels[::-1, :]
+        history.append(f"rows flipped (PatientOrientation row direction {row_dir})")
+    return pixels, history
+
+
+def radiograph_from_array(pixels, spacing_mm, view, source="array") -> Radiograph:
+    """Wrap an array already in the project's convention (e.g. from a Slicer volume)."""
+    return Radiograph(np.asarray(pixels, dtype=np.float32), spacing_mm, view, source)
+
+
+def save_radiograph(path, radiograph: Radiograph) -> None:
+    """Write a radiograph: 16-bit PNG (no spacing in the file) or NRRD/MHA/NIfTI (with spacing)."""
+    path = os.fspath(path)
+    pixels = radiograph.pixels
+    if path.lower().endswith(".png"):
+        from PIL import Image
+
+        low, high = float(pixels.min()), float(pixels.max())
+        if low >= 0 and high <= 65535 and np.allclose(pixels, np.round(pixels)):
+            values = pixels.astype(np.uint16)
+        else:
+            values = np.round((pixels - low) / max(high - low, 1e-12) * 65535).astype(np.uint16)
+        Image.fromarray(values).save(path)
+        return
+    import SimpleITK as sitk
+
+    whole = float(pixels.min()) >= 0 and float(pixels.max()) <= 65535 and np.array_equal(pixels, np.round(pixels))
+    image = sitk.GetImageFromArray(pixels.astype(np.uint16 if whole else np.float32))
+    image.SetSpacing((radiograph.spacing_mm[1], radiograph.spacing_mm[0]))
+    sitk.WriteImage(image, path, True)
+
+
+def save_mask_png(path, mask: np.ndarray) -> None:
+    """Write a binary mask as an 8-bit PNG with values 0 and 255."""
+    from PIL import Image
+
+    Image.fromarray(np.where(mask, 255, 0).astype(np.uint8)).save(os.fspath(path))
+
+
+def load_mask_png(path, shape=None) -> np.ndarray:
+    """Read a binary mask PNG (any non-zero pixel is inside); check its shape if given."""
+    from PIL import Image
+
+    from .errors import MaskError
+
+    try:
+        with Image.open(os.fspath(path)) as image:
+            array = np.array(image.convert("L"))
+    except (OSError, ValueError) as exc:
+        raise MaskError(f"cannot read mask {path}: {exc}") from exc
+    if shape is not None and array.shape != tuple(shape):
+        raise MaskError(f"mask {path} is {array.shape[1]} x {array.shape[0]} px, the image is {shape[1]} x {shape[0]}")
+    return array > 0
