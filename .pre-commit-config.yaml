@@ -18,6 +18,8 @@ repos:
     hooks:
       - id: pyupgrade
         args: ["--py310-plus"]
+        # parameterNodeWrapper needs typing.Optional, not X | None, for node fields
+        exclude: ^XrayRibLungRecon/XrayRibLungRecon\.py$
   - repo: https://github.com/codespell-project/codespell
     rev: v2.3.0
     hooks:

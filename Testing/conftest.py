@@ -14,6 +14,8 @@ import sys
 
 import pytest
 
+pytest_plugins = ("sim_fixtures",)
+
 TESTING_DIR = os.path.dirname(os.path.abspath(__file__))
 if TESTING_DIR not in sys.path:
     sys.path.insert(0, TESTING_DIR)

@@ -72,7 +72,7 @@ def test_self_test_body_passes_headless(entry_module):
     test.runTest()  # setUp clears the scene, then places a synthetic pair and checks the matrices
     names = {slicer.mrmlScene.GetNthNodeByClass(i, "vtkMRMLScalarVolumeNode").GetName()
              for i in range(slicer.mrmlScene.GetNumberOfNodesByClass("vtkMRMLScalarVolumeNode"))}
-    assert names == {"TestPA", "TestLateral"}
+    assert names == {"TestPA", "TestLateral", "TestLateral (image frame)"}  # the resampled copy is new
 
 
 def test_parameter_node_fields_are_typing_unions_of_nodes(entry_module):
@@ -113,6 +113,9 @@ def test_register_sample_data_uses_local_file_uris(entry_module, monkeypatch, tm
             calls.append(kwargs)
 
     monkeypatch.setitem(sys.modules, "SampleData", types.SimpleNamespace(SampleDataLogic=SampleDataLogic))
+    repository_data = MODULE_FILE.parents[1] / "Resources" / "SampleData"
+    if all((repository_data / name).is_file() for name in entry_module.SAMPLE_FILES.values()):
+        assert Path(entry_module._sampleDataDirectory()) == repository_data  # found relative to the module file
     monkeypatch.setattr(entry_module, "_sampleDataDirectory", lambda: None)
     entry_module.registerSampleData()
     assert calls == []  # no files, nothing registered

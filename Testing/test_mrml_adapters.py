@@ -260,23 +260,30 @@ def test_place_volume_node_pair(mrml_scene):
                                                   name="Lateral")
     logic = XrayRibLungReconLogic()
 
+    lateral_before = mrml.volumeNodeToArray(lateral_node)[0][0].copy()
     placed_pa, placed_lateral, frame = logic.placeVolumeNodePair(pa_node, lateral_node, lateralOffsetMm=-6.0)
 
-    assert placed_pa is pa_node and placed_lateral is lateral_node
+    # the PA is already at the common spacing: placed in its own node; the lateral must be
+    # resampled: the user's node is left untouched and the copy goes to a new node
+    assert placed_pa is pa_node and placed_lateral is not lateral_node
+    assert placed_lateral.GetName() == "Lateral (image frame)"
+    np.testing.assert_array_equal(mrml.volumeNodeToArray(lateral_node)[0][0], lateral_before)
+    np.testing.assert_allclose(lateral_node.GetSpacing(), (0.4, 0.4, 0.4))
     assert frame == ImageFrame(0.5, (96, 80), (88, 72), -6.0)  # 110 x 0.4 / 0.5, 90 x 0.4 / 0.5
     np.testing.assert_allclose(ijk_to_ras(pa_node), frame.pa_ijk_to_ras(), atol=1e-12)
-    np.testing.assert_allclose(ijk_to_ras(lateral_node), frame.lateral_ijk_to_ras(), atol=1e-12)
+    np.testing.assert_allclose(ijk_to_ras(placed_lateral), frame.lateral_ijk_to_ras(), atol=1e-12)
     np.testing.assert_array_equal(mrml.volumeNodeToArray(pa_node)[0][0], pa_pixels)  # already at 0.5 mm
-    resampled = mrml.volumeNodeToArray(lateral_node)[0][0]
+    resampled = mrml.volumeNodeToArray(placed_lateral)[0][0]
     assert resampled.shape == (88, 72)
     assert resampled.mean() == pytest.approx(lateral_pixels.mean(), abs=0.02)
-    assert mrml_scene.GetNumberOfNodesByClass("vtkMRMLScalarVolumeNode") == 2
+    assert mrml_scene.GetNumberOfNodesByClass("vtkMRMLScalarVolumeNode") == 3
 
-    # Placing again is idempotent; flipLateral mirrors the columns.
-    before = mrml.volumeNodeToArray(lateral_node)[0][0]
-    _, _, again = logic.placeVolumeNodePair(pa_node, lateral_node, lateralOffsetMm=-6.0, flipLateral=True)
-    assert again == frame
-    np.testing.assert_array_equal(mrml.volumeNodeToArray(lateral_node)[0][0], before[:, ::-1])
+    # Placing the placed pair again is idempotent and in place; flipLateral mirrors the columns.
+    before = mrml.volumeNodeToArray(placed_lateral)[0][0]
+    _, again_lateral, again = logic.placeVolumeNodePair(pa_node, placed_lateral, lateralOffsetMm=-6.0,
+                                                        flipLateral=True)
+    assert again == frame and again_lateral is placed_lateral
+    np.testing.assert_array_equal(mrml.volumeNodeToArray(placed_lateral)[0][0], before[:, ::-1])
 
 
 def test_place_volume_node_pair_rejects_bad_pairs(mrml_scene):
@@ -366,3 +373,22 @@ def test_mrb_round_trip_keeps_placement(mrml_scene, tmp_path):
             assert mrml.imageFrameFromNode(node) == frame
     finally:
         reloaded.close()
+
+
+def test_registered_sample_pair_loads(mrml_scene):
+    """The sample pair the module registers in Sample Data loads and keeps its file spacing."""
+    from pathlib import Path
+
+    data_dir = Path(__file__).resolve().parents[1] / "Resources" / "SampleData"
+    pa_path, lateral_path = data_dir / "XrayRibLungRecon-PA.nrrd", data_dir / "XrayRibLungRecon-Lateral.nrrd"
+    if not (pa_path.is_file() and lateral_path.is_file()):
+        pytest.skip(f"sample pair not generated yet in {data_dir}")
+    files = {path: sitk.ReadImage(str(path)) for path in (pa_path, lateral_path)}
+    pa_node, lateral_node, frame = XrayRibLungReconLogic().loadRadiographPair(pa_path, lateral_path)
+    finest = [min(image.GetSpacing()[:2]) for image in files.values()]
+    assert frame.spacing_mm == pytest.approx(max(finest))
+    for node, path in ((pa_node, pa_path), (lateral_node, lateral_path)):
+        image = files[path]
+        expected = [round(n * s / frame.spacing_mm) for n, s in zip(image.GetSize()[:2], image.GetSpacing()[:2])]
+        assert list(node.GetImageData().GetDimensions()[:2]) == expected
+        np.testing.assert_allclose(node.GetSpacing(), [frame.spacing_mm] * 3)

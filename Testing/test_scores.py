@@ -5,6 +5,7 @@ import math
 import numpy as np
 import pytest
 from vtkmodules.vtkFiltersSources import vtkSphereSource
+
 from XrayRibLungReconLib import scores
 from XrayRibLungReconLib.errors import MaskError, SpacingError
 from XrayRibLungReconLib.geometry import volume_index_to_ras

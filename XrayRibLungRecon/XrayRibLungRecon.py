@@ -102,8 +102,11 @@ def registerSampleData():
         logging.debug("XrayRibLungRecon: sample data files not found; sample data not registered")
         return
     category = MODULE_NAME
-    if hasattr(SampleData.SampleDataLogic, "registerCustomSampleDataCategory"):
-        SampleData.SampleDataLogic.registerCustomSampleDataCategory(category, title=_("X-ray Rib & Lung"))
+    if hasattr(SampleData.SampleDataLogic, "registerCustomSampleDataCategory"):  # Slicer >= 5.12
+        try:
+            SampleData.SampleDataLogic.registerCustomSampleDataCategory(category, title=_("X-ray Rib & Lung"))
+        except TypeError as exc:  # a different signature: the category still works without a title
+            logging.debug(f"XrayRibLungRecon: sample data category title not set ({exc})")
 
     fileNames = [SAMPLE_FILES["PA"], SAMPLE_FILES["lateral"]]
     paths = [os.path.join(dataDir, name) for name in fileNames]
@@ -111,13 +114,16 @@ def registerSampleData():
     for path in paths:
         with open(path, "rb") as handle:
             checksums.append("SHA256:" + hashlib.sha256(handle.read()).hexdigest())
-    iconsPath = os.path.join(os.path.dirname(os.path.abspath(__file__)), "Resources", "Icons")
+    thumbnail = os.path.join(dataDir, "XrayRibLungRecon-PA.png")
+    if not os.path.isfile(thumbnail):
+        moduleDir = os.path.dirname(os.path.abspath(__file__))
+        thumbnail = os.path.join(moduleDir, "Resources", "Icons", "XrayRibLungRecon.png")
     SampleData.SampleDataLogic.registerCustomSampleDataSource(
         # Category and sample name displayed in Sample Data module
         category=category,
         sampleName="XrayRibLungReconChestPair",
-        # Thumbnail (the module icon; a ~260x280 screenshot can replace it)
-        thumbnailFileName=os.path.join(iconsPath, "XrayRibLungRecon.png"),
+        # Thumbnail (260 x 280 picture of the PA sample; the module icon if it is missing)
+        thumbnailFileName=thumbnail,
         # Local files, given as file:// URIs so that nothing is downloaded
         uris=[pathlib.Path(path).as_uri() for path in paths],
         fileNames=fileNames,
@@ -309,7 +315,7 @@ class XrayRibLungReconWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
                     and lateralNode is not self._parameterNode.paVolume):
                 self._parameterNode.lateralVolume = lateralNode
 
-    def setParameterNode(self, inputParameterNode: Optional[XrayRibLungReconParameterNode]) -> None:  # noqa: UP007, UP045
+    def setParameterNode(self, inputParameterNode: XrayRibLungReconParameterNode | None) -> None:
         """Set and observe parameter node.
 
         Observation is needed because when the parameter node is changed then the GUI must be updated immediately.
@@ -370,6 +376,9 @@ class XrayRibLungReconWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
                     lateralOffsetMm=parameterNode.lateralOffsetMm,
                     commonSpacingMm=commonSpacingMm,
                 )
+                # the next stages work on the placed images (resampled ones are new nodes)
+                parameterNode.paVolume = paNode
+                parameterNode.lateralVolume = lateralNode
                 _showPair(paNode, lateralNode)
                 self.ui.statusLabel.text = _(
                     "Placed in the image frame: {spacing:g} mm spacing, PA {paWidth} x {paHeight} px, "
@@ -491,19 +500,20 @@ class XrayRibLungReconTest(ScriptedLoadableModuleTest):
         placedPa, placedLateral, frame = logic.placeVolumeNodePair(paNode, lateralNode, lateralOffsetMm=5.0)
         self.delayDisplay("Placed the pair")
 
-        self.assertIs(placedPa, paNode)
-        self.assertIs(placedLateral, lateralNode)
+        self.assertIs(placedPa, paNode)  # already at the common spacing: placed in place
+        self.assertIsNot(placedLateral, lateralNode)  # resampled: a new node, the user's one is kept
+        self.assertEqual(slicer.util.arrayFromVolume(lateralNode).shape, (1, 110, 90))
         self.assertAlmostEqual(frame.spacing_mm, 0.5)
         self.assertEqual(tuple(frame.pa_shape), (96, 80))
         self.assertEqual(tuple(frame.lateral_shape), (88, 72))  # 110 x 0.4 / 0.5, 90 x 0.4 / 0.5
         np.testing.assert_allclose(
             slicer.util.arrayFromVTKMatrix(_ijkToRas(paNode)), frame.pa_ijk_to_ras(), atol=1e-9)
         np.testing.assert_allclose(
-            slicer.util.arrayFromVTKMatrix(_ijkToRas(lateralNode)), frame.lateral_ijk_to_ras(), atol=1e-9)
+            slicer.util.arrayFromVTKMatrix(_ijkToRas(placedLateral)), frame.lateral_ijk_to_ras(), atol=1e-9)
         # Pixel (row 10, column 20) of the PA image lies at the frame's RAS point
         paRas = _ijkToRas(paNode).MultiplyPoint((20, 10, 0, 1))[:3]
         np.testing.assert_allclose(paRas, frame.pa_pixel_to_ras(10, 20), atol=1e-9)
-        self.assertEqual(slicer.util.arrayFromVolume(lateralNode).shape, (1, 88, 72))
+        self.assertEqual(slicer.util.arrayFromVolume(placedLateral).shape, (1, 88, 72))
         self.delayDisplay("Test passed")
 
 

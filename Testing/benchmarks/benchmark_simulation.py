@@ -39,7 +39,8 @@ def main() -> None:
         result = simulate(ct, settings)
         seconds = time.perf_counter() - start
         masks = result.truth_masks
-        print(f"{spacing:8.2f} {rotation:5.0f} {noise:5.2f} {str(result.pa.shape[1]) + 'x' + str(result.pa.shape[0]):>11} "
+        size = f"{result.pa.shape[1]}x{result.pa.shape[0]}"
+        print(f"{spacing:8.2f} {rotation:5.0f} {noise:5.2f} {size:>11} "
               f"{seconds:7.2f} {peak_memory_mb():8.0f} {100 * masks['lung_mask_pa'].mean():8.1f} "
               f"{100 * masks['lung_mask_pa_any'].mean():6.1f} {100 * result.meta['lung_fraction_hidden_on_pa']:9.1f} "
               f"{len(result.rib_masks):5d}")

@@ -161,8 +161,9 @@ class XrayRibLungReconLogic(ScriptedLoadableModuleLogic):
 
         Each node's slice is read as it is stored (rows = J, columns = I, the
         convention of ``geometry.md``: rows toward the feet, PA columns toward the
-        patient's left, lateral columns toward the back), resampled to the common
-        spacing and written back into the same node with the frame's IJK-to-RAS.
+        patient's left, lateral columns toward the back). A node already at the
+        common spacing only gets the frame's IJK-to-RAS; one that must be resampled
+        is left untouched and its resampled copy goes to a new node.
         ``flipLateral`` mirrors the lateral image, ``invert`` inverts both. Returns
         ``(paNode, lateralNode, frame)``. Raises ``ValueError`` naming the problem
         for a missing view, the same node twice, or a multi-slice volume.
@@ -187,6 +188,11 @@ class XrayRibLungReconLogic(ScriptedLoadableModuleLogic):
                    lateralOffsetMm):
         spacing = self.chooseCommonSpacing(pa.spacing_mm, lateral.spacing_mm, commonSpacingMm)
         self._progress(0.5, f"Resampling both images to {spacing:g} mm")
+        # Never overwrite a user's volume with a resampled copy: resampled images go to new nodes.
+        if paNode is not None and not _isAtSpacing(pa, spacing):
+            paNode, paName = None, scene.GenerateUniqueName(f"{paName} (image frame)")
+        if lateralNode is not None and not _isAtSpacing(lateral, spacing):
+            lateralNode, lateralName = None, scene.GenerateUniqueName(f"{lateralName} (image frame)")
         pa = _atSpacing(pa, spacing)
         lateral = _atSpacing(lateral, spacing)
         frame = ImageFrame(spacing_mm=spacing, pa_shape=tuple(pa.shape), lateral_shape=tuple(lateral.shape),
@@ -237,8 +243,12 @@ def _stem(path) -> str:
     return os.path.splitext(name)[0] or name
 
 
+def _isAtSpacing(image: Radiograph, spacing: float) -> bool:
+    return all(abs(s - spacing) <= 1e-9 * spacing for s in image.spacing_mm)
+
+
 def _atSpacing(image: Radiograph, spacing: float) -> Radiograph:
-    if all(abs(s - spacing) <= 1e-9 * spacing for s in image.spacing_mm):
+    if _isAtSpacing(image, spacing):
         return image
     try:
         return image.resampled(spacing)

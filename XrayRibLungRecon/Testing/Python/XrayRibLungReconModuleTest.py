@@ -115,8 +115,11 @@ class XrayRibLungReconModuleTest(unittest.TestCase):
         self.assertAlmostEqual(frame.lateral_offset_mm, 2.0)
         self.assertEqual(tuple(frame.lateral_shape), (70, 75))  # 140 x 0.3 / 0.6, 150 x 0.3 / 0.6
         np.testing.assert_allclose(_ijkToRas(paNode), frame.pa_ijk_to_ras(), atol=1e-9)
-        np.testing.assert_allclose(_ijkToRas(lateralNode), frame.lateral_ijk_to_ras(), atol=1e-9)
-        self.assertEqual(slicer.util.arrayFromVolume(lateralNode).shape, (1, 70, 75))
+        placedLateral = parameterNode.lateralVolume  # resampled: a new node, the user's one is kept
+        self.assertIsNot(placedLateral, lateralNode)
+        self.assertEqual(slicer.util.arrayFromVolume(lateralNode).shape, (1, 140, 150))
+        np.testing.assert_allclose(_ijkToRas(placedLateral), frame.lateral_ijk_to_ras(), atol=1e-9)
+        self.assertEqual(slicer.util.arrayFromVolume(placedLateral).shape, (1, 70, 75))
         self.assertTrue(widget.ui.applyButton.enabled)
         self.assertEqual(widget.ui.applyButton.text, "Place in image frame")
 
