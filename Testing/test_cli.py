@@ -68,9 +68,12 @@ def test_check_writes_summary(tmp_path, pair, capsys):
     assert summary["inputs"]["PA"]["size_mm"] == [80.0, 64.0]
     assert summary["inputs"]["lateral"]["size_mm"] == [80.0, 72.0]
     assert summary["warnings"] == []
-    written = sitk.ReadImage(str(out / "pa.nrrd"))
-    assert written.GetSize() == (80, 100)
-    assert written.GetSpacing() == pytest.approx((0.8, 0.8))
+    written = sitk.ReadImage(str(out / "pa.nrrd"))  # a one-slice volume in the coronal plane of the frame
+    assert written.GetSize() == (80, 100, 1)
+    assert written.GetSpacing() == pytest.approx((0.8, 0.8, 0.8))
+    frame = ImageFrame.from_dict(summary["frame"])
+    lps = np.array(written.TransformIndexToPhysicalPoint((7, 3, 0)))
+    np.testing.assert_allclose(lps * [-1, -1, 1], frame.pa_pixel_to_ras(3, 7), atol=1e-6)
 
 
 def test_check_with_spacing_options(tmp_path, pair):

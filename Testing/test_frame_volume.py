@@ -94,3 +94,21 @@ def test_reading_anisotropic_voxels(tmp_path):
     sitk.WriteImage(image, str(tmp_path / "aniso.nrrd"))
     with pytest.raises(GeometryError, match="isotropic"):
         read_frame_volume(tmp_path / "aniso.nrrd")
+
+
+def test_placed_image_lands_on_its_plane(tmp_path):
+    import SimpleITK as sitk
+
+    from XrayRibLungReconLib.frame_volume import write_placed_image
+    from XrayRibLungReconLib.geometry import ImageFrame
+
+    frame = ImageFrame(0.5, (70, 90), (80, 100), lateral_offset_mm=4.0)
+    pixels = np.random.default_rng(0).random((80, 100)).astype(np.float32)
+    write_placed_image(tmp_path / "lateral.nrrd", pixels, frame.lateral_ijk_to_ras())
+    image = sitk.ReadImage(str(tmp_path / "lateral.nrrd"))
+    assert image.GetSize() == (100, 80, 1)
+    for row, col in ((0, 0), (10, 20), (79, 99)):
+        lps = np.array(image.TransformIndexToPhysicalPoint((col, row, 0)))
+        ras = lps * np.array([-1, -1, 1])
+        np.testing.assert_allclose(ras, frame.lateral_pixel_to_ras(row, col), atol=1e-6)
+    assert np.array_equal(sitk.GetArrayFromImage(image)[0], pixels)

@@ -103,13 +103,13 @@ def run_check(args) -> int:
     """Load both views, check them, place them in the image frame and write what was found."""
     import numpy as np
 
-    from .radiograph import save_radiograph
+    from .frame_volume import write_placed_image
 
     pa, lateral, frame = load_pair(args)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    save_radiograph(out / "pa.nrrd", pa)
-    save_radiograph(out / "lateral.nrrd", lateral)
+    write_placed_image(out / "pa.nrrd", pa.pixels, frame.pa_ijk_to_ras())  # opens in Slicer in the coronal plane
+    write_placed_image(out / "lateral.nrrd", lateral.pixels, frame.lateral_ijk_to_ras())  # sagittal plane
     warnings = pa.warnings + lateral.warnings
     summary = {
         "version": __version__,

@@ -45,3 +45,21 @@ def read_frame_volume(path) -> tuple[np.ndarray, float]:
     if not np.allclose(direction, _DIRECTION_LPS, atol=1e-6):
         raise GeometryError(f"{path}: not on the image frame grid (direction {direction.ravel().tolist()})")
     return sitk.GetArrayFromImage(image), spacing[0]
+
+
+def write_placed_image(path, pixels: np.ndarray, ijk_to_ras: np.ndarray, compress: bool = True) -> None:
+    """Write a 2D image as a one-slice volume placed by its 4x4 IJK-to-RAS (e.g. the PA
+    image in the coronal plane, ``ImageFrame.pa_ijk_to_ras``), so that 3D Slicer shows it
+    where the frame's meshes and markups are."""
+    import SimpleITK as sitk
+
+    matrix = np.asarray(ijk_to_ras, float)
+    spacing = np.linalg.norm(matrix[:3, :3], axis=0)
+    check_spacing(spacing, "image spacing")
+    lps = np.diag([-1.0, -1.0, 1.0])
+    direction = lps @ (matrix[:3, :3] / spacing)
+    image = sitk.GetImageFromArray(np.ascontiguousarray(pixels[np.newaxis]))
+    image.SetSpacing(tuple(float(v) for v in spacing))
+    image.SetDirection(tuple(direction.ravel()))
+    image.SetOrigin(tuple(lps @ matrix[:3, 3]))
+    sitk.WriteImage(image, str(path), compress)

@@ -57,7 +57,8 @@ class Radiograph:
 
     def __post_init__(self):
         self.view = normalize_view(self.view)
-        self.spacing_mm = tuple(np.broadcast_to(check_spacing(self.spacing_mm, f"{self.view} pixel spacing"), (2,)))
+        spacing = np.broadcast_to(check_spacing(self.spacing_mm, f"{self.view} pixel spacing"), (2,))
+        self.spacing_mm = (float(spacing[0]), float(spacing[1]))
         self.pixels = np.asarray(self.pixels, dtype=np.float32)
         check_pixels(self.pixels, self.source or f"{self.view} image")
 
@@ -72,6 +73,8 @@ class Radiograph:
 
     def resampled(self, spacing_mm: float) -> Radiograph:
         """A copy resampled to an isotropic ``spacing_mm`` (top-left edge kept)."""
+        if all(abs(s - spacing_mm) <= 1e-9 * spacing_mm for s in self.spacing_mm):
+            return replace(self, pixels=self.pixels.copy(), history=list(self.history), warnings=list(self.warnings))
         pixels = resample_image(self.pixels, self.spacing_mm, (spacing_mm, spacing_mm))
         history = self.history + [f"resampled from {self.spacing_mm} to {spacing_mm:g} mm"]
         try:

@@ -1,0 +1,408 @@
+"""Lung-field segmentation in the PA radiograph (method.md section 3), and beyond.
+
+The paper's steps, each a function: mean threshold; spine and lung seeds on the
+middle row; threshold lowering until no dark path joins a seed to the border; border
+clearing; Gaussian smoothing and re-threshold; the two largest regions; boundary
+tracing from the top-most pixel with a vertex every ``rbar / 2``; normal-profile
+refinement of the lower inner boundary. **Beyond** the paper, a marker-based
+watershed on the gradient magnitude moves the coarse threshold boundary to the
+strongest edge before the boundary is traced (``LungFieldParameters.edge_snap``).
+
+Lengths are in mm (converted with the pixel spacing) or in units of ``rbar``, the
+mean rib spacing, so results do not depend on resolution. Before the ribs are
+measured, ``rbar`` is estimated as ``TYPICAL_RIB_SPACING_MM`` (or from the image
+height when the spacing is unknown).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import ndimage
+
+from .errors import InputImageError, MaskError
+from .geometry import ImageFrame
+from .radiograph import PA, Radiograph
+
+TYPICAL_RIB_SPACING_MM = 23.0  # vertical distance between the lateral arcs of consecutive adult ribs
+RIB_SPACINGS_PER_IMAGE_HEIGHT = 16.0  # a PA chest image is about 16 rib spacings high
+LEFT, RIGHT = 1, 2  # labels of the patient's left lung (image right) and right lung (image left)
+
+
+@dataclass
+class LungFieldParameters:
+    """Parameters of lung-field segmentation; lengths in mm or in ``rbar`` units."""
+
+    rbar_mm: float | None = None  # mean rib spacing; None = estimate (TYPICAL_RIB_SPACING_MM)
+    presmooth_mm: float = 1.0  # Gaussian sigma before thresholding (noise)
+    threshold_step: float = 0.005  # threshold lowering step, fraction of the normalised range
+    seed_row_fraction: float = 0.5  # the seed row, as a fraction of the image height
+    min_seed_run_rbar: float = 0.4  # a dark run must be this wide to seed a lung
+    smoothing_mm: float = 3.0  # step 5: Gaussian sigma of the mask smoothing
+    edge_snap: bool = True  # beyond: watershed on the gradient from the thresholded regions
+    edge_sigma_mm: float = 1.0  # gradient scale of the watershed
+    edge_band_rbar: float = 0.6  # how far the watershed may move the boundary, in rbar
+    vertex_spacing_rbar: float = 0.5  # step 6: one contour vertex every rbar / 2
+    refine: bool = True  # step 7
+    profile_length_rbar: float = 0.5  # half-length of each normal profile
+    profile_sigma_mm: float = 1.5  # Gaussian smoothing of the profile
+    edge_threshold: float = 0.02  # minimal intensity change per mm (normalised) to move a vertex
+    max_area_fraction: float = 0.7  # a "lung field" larger than this share of the image is refused
+
+
+@dataclass
+class LungFieldResult:
+    """Lung fields of a PA image: labelled mask, discretized contours and every stage."""
+
+    labels: np.ndarray  # uint8 (rows, cols): 0 background, LEFT (1), RIGHT (2)
+    contours_px: dict[str, np.ndarray]  # 'left'/'right' -> (N, 2) vertices (row, col), closed, top-most first
+    stages: dict[str, np.ndarray] = field(default_factory=dict)  # stage name -> bool mask
+    rbar_px: float = 0.0
+    rbar_source: str = ""
+    thresholds: dict[str, float] = field(default_factory=dict)
+    seeds_px: dict[str, tuple[int, int]] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
+
+    @property
+    def mask(self) -> np.ndarray:
+        return self.labels > 0
+
+    def contours_mm(self, frame: ImageFrame) -> dict[str, np.ndarray]:
+        """Contour vertices as RAS points (mm) on the PA image's plane of ``frame``."""
+        return {side: frame.pa_pixel_to_ras(v[:, 0], v[:, 1]) for side, v in self.contours_px.items()}
+
+
+# --- step 0: units -------------------------------------------------------------------
+
+def estimate_rbar_px(radiograph: Radiograph, rbar_mm: float | None = None) -> tuple[float, str]:
+    """The rib spacing ``rbar`` in pixels before the ribs are measured, and how it was found."""
+    spacing = float(np.mean(radiograph.spacing_mm))
+    if rbar_mm is not None:
+        return rbar_mm / spacing, f"given: {rbar_mm:g} mm"
+    spacing_guessed = any("no pixel spacing" in w for w in radiograph.warnings)
+    if spacing_guessed:
+        rbar = radiograph.shape[0] / RIB_SPACINGS_PER_IMAGE_HEIGHT
+        return rbar, f"estimated from the image height (no pixel spacing): {rbar:.1f} px"
+    return TYPICAL_RIB_SPACING_MM / spacing, f"estimated: typical adult rib spacing {TYPICAL_RIB_SPACING_MM:g} mm"
+
+
+def normalize_intensity(pixels: np.ndarray) -> np.ndarray:
+    """Scale to [0, 1] between the 0.5th and 99.5th percentiles (robust to text and borders)."""
+    low, high = np.percentile(pixels, [0.5, 99.5])
+    if high <= low:
+        raise InputImageError("the PA image has no contrast (it is blank)")
+    return np.clip((pixels.astype(np.float32) - low) / (high - low), 0.0, 1.0)
+
+
+# --- steps 1-5 -------------------------------------------------------------------------
+
+def mean_threshold(image: np.ndarray) -> float:
+    """Step 1: the image's mean intensity; darker pixels are lung candidates."""
+    return float(image.mean())
+
+
+def _runs(values: np.ndarray) -> list[tuple[int, int]]:
+    """(start, stop) of the runs of True in a 1D boolean array."""
+    padded = np.concatenate([[False], values, [False]])
+    edges = np.flatnonzero(np.diff(padded.astype(np.int8)))
+    return list(zip(edges[::2], edges[1::2]))
+
+
+def find_seeds(image: np.ndarray, threshold: float, row: int, min_run_px: float):
+    """Step 2: on ``row``, the bright run nearest the centre is the spine; the dark runs
+    just left and right of it are seeds inside the two lungs.
+
+    Returns ``{'spine': (row, col), 'right': (row, col), 'left': (row, col)}`` (the
+    patient's right lung is on the image's left) or ``None`` if the row does not cross
+    a spine flanked by two lungs.
+    """
+    dark = image[row] < threshold
+    centre = image.shape[1] / 2
+    bright = [run for run in _runs(~dark) if run[0] > 0 and run[1] < image.shape[1]]
+    dark_runs = [run for run in _runs(dark) if run[1] - run[0] >= min_run_px]
+    if not bright or len(dark_runs) < 2:
+        return None
+    spine = min(bright, key=lambda run: abs((run[0] + run[1]) / 2 - centre))
+    left_of = [run for run in dark_runs if run[1] <= spine[0]]
+    right_of = [run for run in dark_runs if run[0] >= spine[1]]
+    if not left_of or not right_of:
+        return None
+    image_left, image_right = left_of[-1], right_of[0]
+    return {
+        "spine": (row, int((spine[0] + spine[1]) // 2)),
+        "right": (row, int((image_left[0] + image_left[1]) // 2)),
+        "left": (row, int((image_right[0] + image_right[1]) // 2)),
+    }
+
+
+def seeds_on_middle_rows(image: np.ndarray, threshold: float, params: LungFieldParameters, rbar_px: float):
+    """Step 2 on the middle row, or on the nearest row (within the central third) that works."""
+    rows = image.shape[0]
+    start = int(round(params.seed_row_fraction * (rows - 1)))
+    offsets = sorted(range(-rows // 6, rows // 6 + 1), key=abs)
+    for offset in offsets[:: max(1, int(rbar_px // 4))]:
+        seeds = find_seeds(image, threshold, start + offset, params.min_seed_run_rbar * rbar_px)
+        if seeds is not None:
+            return seeds
+    raise InputImageError(
+        "the seed rows do not cross a bright spine between two dark lungs: is this a PA chest image "
+        "(not a lateral, not inverted, not blank)?"
+    )
+
+
+def _touches_border(dark: np.ndarray, seed) -> bool:
+    labels, _ = ndimage.label(dark)
+    value = labels[seed]
+    if value == 0:
+        return False
+    border = np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]])
+    return bool(np.any(border == value))
+
+
+def lower_threshold(image: np.ndarray, threshold: float, seeds: dict, step: float) -> float:
+    """Step 3: lower the threshold until no dark path joins either lung seed to the border.
+
+    Lowering only shrinks the dark set, so the first enclosing threshold is found by
+    bisection on the grid of ``step``. Raises ``MaskError`` if no threshold above a
+    seed's own intensity encloses it.
+    """
+    lung_seeds = [seeds["left"], seeds["right"]]
+    floor = max(float(image[s]) for s in lung_seeds) + step
+
+    def enclosed(t):
+        dark = image < t
+        return not any(_touches_border(dark, s) for s in lung_seeds)
+
+    if enclosed(threshold):
+        return threshold
+    if not enclosed(floor):
+        raise MaskError("a lung seed stays connected to the image border at every threshold: "
+                        "the lungs cannot be separated from the outside of the body")
+    high, low = threshold, floor  # not enclosed at high, enclosed at low
+    while high - low > step:
+        middle = 0.5 * (high + low)
+        if enclosed(middle):
+            low = middle
+        else:
+            high = middle
+    return low
+
+
+def clear_border(dark: np.ndarray) -> np.ndarray:
+    """Step 4: dark regions connected to the image border become bright."""
+    labels, _ = ndimage.label(dark)
+    border = np.unique(np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]]))
+    return dark & ~np.isin(labels, border[border > 0])
+
+
+def smooth_mask(mask: np.ndarray, sigma_px: float) -> np.ndarray:
+    """Step 5a: Gaussian blur of the mask, threshold again at one half (smooth borders, no specks)."""
+    return ndimage.gaussian_filter(mask.astype(np.float32), sigma_px) > 0.5
+
+
+def two_largest_regions(mask: np.ndarray, seeds: dict | None = None) -> np.ndarray:
+    """Step 5b: the two largest dark regions, labelled LEFT (image right) and RIGHT (image left).
+
+    Where seeds are given, the regions holding them are taken first.
+    """
+    labels, count = ndimage.label(mask)
+    if count < 2:
+        raise MaskError(f"found {count} lung region(s), need two: is this a PA chest image "
+                        "(not a lateral, not inverted, not blank)?")
+    sizes = ndimage.sum_labels(np.ones_like(labels), labels, np.arange(1, count + 1))
+    order = list(np.argsort(sizes)[::-1] + 1)
+    chosen = []
+    for key in ("left", "right"):
+        if seeds and labels[seeds[key]] > 0 and labels[seeds[key]] not in chosen:
+            chosen.append(labels[seeds[key]])
+    for value in order:
+        if len(chosen) == 2:
+            break
+        if value not in chosen:
+            chosen.append(value)
+    out = np.zeros(mask.shape, np.uint8)
+    columns = [np.nonzero(labels == v)[1].mean() for v in chosen]
+    left_value, right_value = (chosen[0], chosen[1]) if columns[0] > columns[1] else (chosen[1], chosen[0])
+    out[labels == left_value] = LEFT
+    out[labels == right_value] = RIGHT
+    return out
+
+
+# --- beyond: edge snapping -----------------------------------------------------------------
+
+def snap_to_edges(image: np.ndarray, labels: np.ndarray, sigma_px: float, band_px: float) -> np.ndarray:
+    """Move each lung's boundary to the strongest nearby edge (marker-based watershed).
+
+    Markers: each lung eroded by ``band_px``; background: everything farther than
+    ``band_px`` from both lungs. The watershed of the gradient magnitude between them
+    places the boundary on the steepest intensity change, as a radiologist would.
+    """
+    from skimage.segmentation import watershed
+
+    gradient = ndimage.gaussian_gradient_magnitude(image.astype(np.float32), sigma_px)
+    markers = np.zeros(labels.shape, np.int32)
+    lungs = labels > 0
+    outside = ndimage.distance_transform_edt(~lungs) > band_px
+    markers[outside] = 3
+    for value in (LEFT, RIGHT):
+        region = labels == value
+        core = ndimage.distance_transform_edt(region) > band_px
+        if not core.any():
+            core = ndimage.binary_erosion(region, iterations=1) | (region & ~ndimage.binary_erosion(region))
+        markers[core] = value
+    result = watershed(gradient, markers)
+    out = np.where(result == 3, 0, result).astype(np.uint8)
+    for value in (LEFT, RIGHT):  # one filled region per lung
+        region = ndimage.binary_fill_holes(out == value)
+        lab, count = ndimage.label(region)
+        if count > 1:
+            sizes = ndimage.sum_labels(region, lab, np.arange(1, count + 1))
+            region = lab == (1 + int(np.argmax(sizes)))
+        out[out == value] = 0
+        out[region] = value
+    return out
+
+
+# --- steps 6-7 ------------------------------------------------------------------------------
+
+def trace_contour(region: np.ndarray, vertex_spacing_px: float) -> np.ndarray:
+    """Step 6: the region's boundary from its top-most point, one vertex every ``vertex_spacing_px``.
+
+    Returns (N, 2) vertices (row, col) of a closed polygon (the last vertex is not repeated).
+    """
+    from skimage import measure
+
+    padded = np.pad(region.astype(np.float32), 1)
+    contours = measure.find_contours(padded, 0.5)
+    if not contours:
+        raise MaskError("a lung region has no boundary (empty mask)")
+    contour = max(contours, key=len)[:-1] - 1.0
+    start = int(np.argmin(contour[:, 0] + 1e-6 * contour[:, 1]))
+    contour = np.roll(contour, -start, axis=0)
+    closed = np.vstack([contour, contour[:1]])
+    lengths = np.r_[0.0, np.cumsum(np.hypot(*np.diff(closed, axis=0).T))]
+    count = max(8, int(round(lengths[-1] / max(vertex_spacing_px, 1.0))))
+    positions = np.linspace(0.0, lengths[-1], count, endpoint=False)
+    return np.stack([np.interp(positions, lengths, closed[:, 0]), np.interp(positions, lengths, closed[:, 1])], 1)
+
+
+def polygon_mask(vertices: np.ndarray, shape) -> np.ndarray:
+    """Rasterize a closed polygon of (row, col) vertices."""
+    from skimage.draw import polygon
+
+    mask = np.zeros(shape, bool)
+    rr, cc = polygon(vertices[:, 0] + 0.5, vertices[:, 1] + 0.5, shape)
+    mask[rr, cc] = True
+    return mask
+
+
+def lower_inner_vertices(vertices: np.ndarray, side: str, image_width: int) -> np.ndarray:
+    """Indices of the vertices on the lower inner boundary (diaphragm and heart border):
+    below the region's mid-height and on its medial half or its bottom."""
+    rows, cols = vertices[:, 0], vertices[:, 1]
+    mid_row = 0.5 * (rows.min() + rows.max())
+    mid_col = 0.5 * (cols.min() + cols.max())
+    medial = cols <= mid_col if side == "left" else cols >= mid_col
+    bottom = rows >= rows.min() + 0.8 * (rows.max() - rows.min())
+    return np.flatnonzero((rows >= mid_row) & (medial | bottom))
+
+
+def refine_vertices(image: np.ndarray, vertices: np.ndarray, indices, length_px: float, sigma_px: float,
+                    threshold: float) -> np.ndarray:
+    """Step 7: move each chosen vertex along its boundary normal to the largest intensity change.
+
+    The profile is sampled on a Bresenham line through the vertex (``length_px`` each
+    side), smoothed with a Gaussian of ``sigma_px``, differentiated; the vertex moves to
+    the largest rise from lung (dark, inside) to the outside (bright) if that rise per
+    pixel exceeds ``threshold``.
+    """
+    from skimage.draw import line
+
+    refined = vertices.copy()
+    count = len(vertices)
+    area = 0.5 * np.sum(vertices[:, 1] * np.roll(vertices[:, 0], -1) - np.roll(vertices[:, 1], -1) * vertices[:, 0])
+    orientation = 1.0 if area > 0 else -1.0
+    rows, cols = image.shape
+    for index in indices:
+        before, after = vertices[(index - 1) % count], vertices[(index + 1) % count]
+        tangent = after - before
+        norm = np.hypot(*tangent)
+        if norm == 0:
+            continue
+        normal = orientation * np.array([tangent[1], -tangent[0]]) / norm  # points outward
+        start = np.round(vertices[index] - length_px * normal).astype(int)
+        stop = np.round(vertices[index] + length_px * normal).astype(int)
+        rr, cc = line(start[0], start[1], stop[0], stop[1])
+        inside = (rr >= 0) & (rr < rows) & (cc >= 0) & (cc < cols)
+        if inside.sum() < 5:
+            continue
+        rr, cc = rr[inside], cc[inside]
+        profile = ndimage.gaussian_filter1d(image[rr, cc].astype(np.float64), max(sigma_px, 0.5))
+        rise = np.gradient(profile)
+        direction = np.array([rr[-1] - rr[0], cc[-1] - cc[0]], float)
+        if direction @ normal < 0:
+            rise = -rise[::-1]
+            rr, cc = rr[::-1], cc[::-1]
+        best = int(np.argmax(rise))
+        if rise[best] > threshold:
+            refined[index] = (rr[best], cc[best])
+    return refined
+
+
+# --- the whole stage ---------------------------------------------------------------------------
+
+def segment_lung_fields(radiograph: Radiograph, params: LungFieldParameters | None = None,
+                        progress=None) -> LungFieldResult:
+    """Segment both lung fields of a PA radiograph (method.md section 3, plus edge snapping)."""
+    params = params or LungFieldParameters()
+    report = progress or (lambda fraction, message: None)
+    if radiograph.view != PA:
+        raise InputImageError(f"lung fields are segmented on the PA image, got a {radiograph.view} image")
+    spacing = float(np.mean(radiograph.spacing_mm))
+    rbar_px, rbar_source = estimate_rbar_px(radiograph, params.rbar_mm)
+    image = normalize_intensity(radiograph.pixels)
+    if params.presmooth_mm > 0:
+        image = ndimage.gaussian_filter(image, params.presmooth_mm / spacing)
+    report(0.1, "mean threshold and seeds")
+    threshold = mean_threshold(image)
+    seeds = seeds_on_middle_rows(image, threshold, params, rbar_px)
+    report(0.25, "lowering the threshold")
+    lowered = lower_threshold(image, threshold, seeds, params.threshold_step)
+    dark = clear_border(image < lowered)
+    report(0.4, "smoothing")
+    smoothed = smooth_mask(dark, params.smoothing_mm / spacing)
+    initial = two_largest_regions(smoothed, seeds)
+    stages = {"initial": initial > 0}
+    labels = initial
+    if params.edge_snap:
+        report(0.55, "snapping to edges")
+        labels = snap_to_edges(image, initial, params.edge_sigma_mm / spacing, params.edge_band_rbar * rbar_px)
+        stages["edges"] = labels > 0
+    report(0.7, "tracing the contours")
+    contours = {}
+    discretized = np.zeros(image.shape, np.uint8)
+    for side, value in (("left", LEFT), ("right", RIGHT)):
+        contours[side] = trace_contour(labels == value, params.vertex_spacing_rbar * rbar_px)
+        discretized[polygon_mask(contours[side], image.shape)] = value
+    stages["discretized"] = discretized > 0
+    final = discretized
+    if params.refine:
+        report(0.85, "refining the lower inner boundary")
+        refined = np.zeros(image.shape, np.uint8)
+        for side, value in (("left", LEFT), ("right", RIGHT)):
+            indices = lower_inner_vertices(contours[side], side, image.shape[1])
+            contours[side] = refine_vertices(image, contours[side], indices, params.profile_length_rbar * rbar_px,
+                                             params.profile_sigma_mm / spacing, params.edge_threshold * spacing)
+            refined[polygon_mask(contours[side], image.shape) & (refined == 0)] = value
+        stages["refined"] = refined > 0
+        final = refined
+    area = float((final > 0).mean())
+    if area > params.max_area_fraction:
+        raise MaskError(f"the lung fields cover {100 * area:.0f} % of the image: not a plausible PA chest image")
+    for value, side in ((LEFT, "left"), (RIGHT, "right")):
+        if not (final == value).any():
+            raise MaskError(f"the {side} lung field is empty")
+    report(1.0, "lung fields done")
+    return LungFieldResult(final, contours, stages, rbar_px, rbar_source,
+                           {"mean": threshold, "lowered": lowered}, seeds, list(radiograph.warnings))
