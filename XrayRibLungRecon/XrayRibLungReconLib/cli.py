@@ -12,6 +12,8 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 from . import __version__
 from .errors import XrayReconError
 
@@ -97,6 +99,55 @@ def load_pair(args):
     pa, lateral = pa.resampled(spacing), lateral.resampled(spacing)
     frame = ImageFrame(spacing, pa.shape, lateral.shape, args.lateral_offset)
     return pa, lateral, frame
+
+
+def run_segment_lungs(args) -> int:
+    """PA lung fields: ``lung_mask_pa.png`` (0/255), ``lung_labels_pa.png`` (1 left, 2 right),
+    ``lung_contours.json`` (discretized vertices in pixels and mm)."""
+    from .geometry import ImageFrame
+    from .lung_fields import LungFieldParameters, segment_lung_fields
+    from .radiograph import PA, load_radiograph, save_mask_png
+
+    pa = load_radiograph(args.pa, PA, spacing_mm=args.spacing, invert=args.invert)
+    pa = pa.resampled(min(pa.spacing_mm))
+    progress = Progress("segment-lungs", args.quiet)
+    try:
+        result = segment_lung_fields(pa, LungFieldParameters(rbar_mm=args.rbar), progress)
+    finally:
+        progress.close()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    save_mask_png(out / "lung_mask_pa.png", result.mask)
+    from PIL import Image
+
+    Image.fromarray(result.labels).save(out / "lung_labels_pa.png")
+    if args.stages:
+        for stage, mask in result.stages.items():
+            save_mask_png(out / f"stage_{stage}.png", mask)
+    frame = ImageFrame(pa.spacing_mm[0], pa.shape, pa.shape)
+    contours_mm = result.contours_mm(frame)
+    document = {
+        "spacing_mm": pa.spacing_mm[0],
+        "shape_px": list(pa.shape),
+        "rbar_px": result.rbar_px,
+        "rbar_source": result.rbar_source,
+        "thresholds": result.thresholds,
+        "seeds_px": {k: list(v) for k, v in result.seeds_px.items()},
+        "labels": {"left": 1, "right": 2},
+        "note": "vertices_mm are RAS on the PA image's plane of a frame of this image alone",
+        "contours": {side: {"vertices_px": np.round(v, 2).tolist(),
+                            "vertices_mm": np.round(contours_mm[side], 3).tolist()}
+                     for side, v in result.contours_px.items()},
+        "warnings": result.warnings,
+    }
+    with open(out / "lung_contours.json", "w") as handle:
+        json.dump(document, handle, indent=2)
+    for message in result.warnings:
+        print(f"warning: {message}", file=sys.stderr)
+    area = {side: int((result.labels == value).sum()) for side, value in (("left", 1), ("right", 2))}
+    print(f"lung fields: left {area['left'] * pa.spacing_mm[0] ** 2 / 100:.0f} cm2, right "
+          f"{area['right'] * pa.spacing_mm[0] ** 2 / 100:.0f} cm2 (rbar {result.rbar_source}); wrote {out}")
+    return 0
 
 
 def run_check(args) -> int:
@@ -189,6 +240,15 @@ def build_parser() -> argparse.ArgumentParser:
                           help="voxel size (mm) of the 3D truth labels")
     simulate.add_argument("--seed", type=int, default=0, help="random seed of the noise")
     simulate.set_defaults(run=run_simulate)
+
+    lungs = commands.add_parser("segment-lungs", help="lung fields of a PA radiograph")
+    lungs.add_argument("pa", help="PA radiograph")
+    lungs.add_argument("--out", required=True, help="output folder")
+    lungs.add_argument("--spacing", type=float, help="pixel spacing (mm), overrides the file")
+    lungs.add_argument("--invert", action="store_true", help="the image stores the lungs bright")
+    lungs.add_argument("--rbar", type=float, help="mean rib spacing (mm), if known")
+    lungs.add_argument("--stages", action="store_true", help="also write every stage's mask")
+    lungs.set_defaults(run=run_segment_lungs)
 
     check = commands.add_parser("check", help="load and check a PA + lateral pair and place it in the image frame")
     _add_pair_options(check)

@@ -35,19 +35,22 @@ class LungFieldParameters:
     """Parameters of lung-field segmentation; lengths in mm or in ``rbar`` units."""
 
     rbar_mm: float | None = None  # mean rib spacing; None = estimate (TYPICAL_RIB_SPACING_MM)
-    presmooth_mm: float = 1.0  # Gaussian sigma before thresholding (noise)
+    presmooth_mm: float = 2.0  # Gaussian sigma before thresholding (noise)
     threshold_step: float = 0.005  # threshold lowering step, fraction of the normalised range
     seed_row_fraction: float = 0.5  # the seed row, as a fraction of the image height
     min_seed_run_rbar: float = 0.4  # a dark run must be this wide to seed a lung
     smoothing_mm: float = 3.0  # step 5: Gaussian sigma of the mask smoothing
     edge_snap: bool = True  # beyond: watershed on the gradient from the thresholded regions
-    edge_sigma_mm: float = 1.0  # gradient scale of the watershed
+    edge_sigma_mm: float = 2.0  # gradient scale of the watershed
     edge_band_rbar: float = 0.6  # how far the watershed may move the boundary, in rbar
     vertex_spacing_rbar: float = 0.5  # step 6: one contour vertex every rbar / 2
     refine: bool = True  # step 7
     profile_length_rbar: float = 0.5  # half-length of each normal profile
     profile_sigma_mm: float = 1.5  # Gaussian smoothing of the profile
     edge_threshold: float = 0.02  # minimal intensity change per mm (normalised) to move a vertex
+    profile_refine: bool = True  # beyond: place every boundary point by its own profile (see place_boundary)
+    dense_spacing_mm: float = 2.0  # spacing of the boundary points placed by their profiles
+    rise_fraction: float = 0.1  # a "first rise" is this share of the lung-to-outside contrast
     max_area_fraction: float = 0.7  # a "lung field" larger than this share of the image is refused
 
 
@@ -350,7 +353,129 @@ def refine_vertices(image: np.ndarray, vertices: np.ndarray, indices, length_px:
     return refined
 
 
+# --- beyond: every boundary point placed by its own profile -------------------------------------
+
+def outward_normals(vertices: np.ndarray, region: np.ndarray) -> np.ndarray:
+    """Unit normals (row, col) of a closed contour, pointing out of ``region``."""
+    tangent = np.roll(vertices, -1, axis=0) - np.roll(vertices, 1, axis=0)
+    tangent /= np.linalg.norm(tangent, axis=1, keepdims=True) + 1e-12
+    normals = np.stack([tangent[:, 1], -tangent[:, 0]], axis=1)
+    probe = np.clip(np.round(vertices + 2.0 * normals).astype(int), 0, np.array(region.shape) - 1)
+    if region[probe[:, 0], probe[:, 1]].mean() > 0.5:
+        normals = -normals
+    return normals
+
+
+def boundary_classes(normals: np.ndarray, side: str) -> np.ndarray:
+    """Where each boundary point faces: 'lateral' (chest wall), 'medial' (mediastinum), 'up' (apex)
+    or 'down' (diaphragm), from its outward normal. The patient's left lung is on the image's right."""
+    toward_centre = normals[:, 1] * (-1.0 if side == "left" else 1.0)
+    return np.where(toward_centre > 0.6, "medial", np.where(toward_centre < -0.6, "lateral",
+                    np.where(normals[:, 0] < 0, "up", "down")))
+
+
+def place_boundary(profile: np.ndarray, offsets: np.ndarray, kind: str, rise_fraction: float, min_rise: float,
+                   blur_px: float = 0.0):
+    """Where the lung ends on one outward intensity profile (dark lung inside, bright outside).
+
+    - chest wall ('lateral'): the lung thins out to nothing, so it ends where the rise
+      ends (the top of the ramp);
+    - apex ('up'): at the steepest rise (clavicles and first ribs blur the ramp);
+    - mediastinum and diaphragm ('medial', 'down'): silhouettes, so the lung ends
+      where the intensity first rises above the lung's own level by ``rise_fraction``
+      of the lung-to-outside contrast.
+    ``blur_px`` is the Gaussian sigma the profile was smoothed with: on a blurred sharp
+    step the rise falls to 25 % of its peak 1.67 sigma past the edge and the intensity
+    passes ``rise_fraction`` (10 %) of the step 1.28 sigma before it; both are taken off
+    so that a sharp edge stays where it is. Returns the offset (pixels along the normal)
+    or ``None`` when there is no edge.
+    """
+    from scipy.special import erfinv
+
+    ramp_end = 1.665 * blur_px
+    first_rise = -np.sqrt(2.0) * erfinv(2.0 * rise_fraction - 1.0) * blur_px
+    rise = np.gradient(profile)
+    steepest = int(np.argmax(rise))
+    if rise[steepest] < min_rise:
+        return None
+    if kind == "lateral":
+        end = steepest
+        while end < len(rise) - 1 and rise[end] > 0.25 * rise[steepest]:
+            end += 1
+        return max(offsets[steepest], offsets[end] - ramp_end)
+    if kind == "up":
+        return offsets[steepest]
+    deep = offsets < 0.5 * offsets[0]
+    lung = float(np.median(profile[deep])) if deep.any() else float(profile[0])
+    level = lung + max(rise_fraction * (float(profile[-1]) - lung), min_rise)
+    above = np.flatnonzero((profile > level) & (offsets > 0.5 * offsets[0]))
+    if not above.size:
+        return offsets[steepest]
+    return min(offsets[steepest], offsets[above[0]] + first_rise)
+
+
+def refine_by_profiles(image: np.ndarray, region: np.ndarray, side: str, spacing_px: float, length_px: float,
+                       sigma_px: float, rise_fraction: float, min_rise: float, presmooth_px: float = 0.0) -> np.ndarray:
+    """Place every boundary point of ``region`` by its profile (``place_boundary``); the
+    moves are median-filtered along the contour so a stray edge cannot pull one point away."""
+    from skimage import measure
+
+    contours = measure.find_contours(np.pad(region.astype(np.float32), 1), 0.5)
+    if not contours:
+        raise MaskError(f"the {side} lung region is empty")
+    vertices = max(contours, key=len)[:-1] - 1.0
+    vertices = vertices[:: max(1, int(round(spacing_px)))]
+    normals = outward_normals(vertices, region)
+    kinds = boundary_classes(normals, side)
+    offsets = np.arange(-length_px, length_px + 0.5, 0.5)
+    smooth = ndimage.gaussian_filter(image.astype(np.float32), sigma_px)
+    points = vertices[:, None, :] + offsets[None, :, None] * normals[:, None, :]
+    profiles = ndimage.map_coordinates(smooth, [points[..., 0], points[..., 1]], order=1, mode="nearest")
+    blur_px = float(np.hypot(sigma_px, presmooth_px))  # the image was smoothed before, too
+    moves = np.zeros(len(vertices))
+    for index, (profile, kind) in enumerate(zip(profiles, kinds)):
+        found = place_boundary(profile, offsets, kind, rise_fraction, min_rise, blur_px)
+        moves[index] = 0.0 if found is None else found
+    moves = ndimage.median_filter(moves, size=5, mode="wrap")
+    return polygon_mask(vertices + moves[:, None] * normals, image.shape)
+
+
 # --- the whole stage ---------------------------------------------------------------------------
+
+MIN_LUNG_AREA_FRACTION = 0.02  # each lung field covers at least this share of a PA chest image
+MIN_LUNG_CONTRAST = 0.08  # lungs are darker than their surroundings by this share of the range
+MAX_HEIGHT_RATIO = 2.0  # the two lung fields' heights differ by less than this factor
+
+
+def check_plausible(image: np.ndarray, labels: np.ndarray, params: LungFieldParameters, rbar_px: float) -> None:
+    """Raise ``MaskError`` naming the problem when the result cannot be two lung fields."""
+    area = float((labels > 0).mean())
+    if area > params.max_area_fraction:
+        raise MaskError(f"the lung fields cover {100 * area:.0f} % of the image: not a plausible PA chest image")
+    heights = []
+    for value, side in ((LEFT, "left"), (RIGHT, "right")):
+        region = labels == value
+        if region.mean() < MIN_LUNG_AREA_FRACTION:
+            raise MaskError(f"the {side} lung field covers {100 * region.mean():.1f} % of the image: "
+                            "no second lung found (a lateral image, an inverted or blank image?)")
+        rows = np.flatnonzero(region.any(axis=1))
+        heights.append(rows[-1] - rows[0] + 1)
+    if max(heights) > MAX_HEIGHT_RATIO * min(heights):
+        raise MaskError(f"the two lung fields are {heights[0]} and {heights[1]} px high: not a pair of lungs")
+    lungs = labels > 0
+    ring = ndimage.binary_dilation(lungs, iterations=max(2, int(0.5 * rbar_px))) & ~lungs
+    contrast = float(np.median(image[ring]) - np.median(image[lungs]))
+    if contrast < MIN_LUNG_CONTRAST:
+        raise MaskError(f"the lung fields are hardly darker than their surroundings (contrast {contrast:.2f}): "
+                        "not a PA chest image, or an inverted one")
+
+
+def _polygons(contours: dict, shape) -> np.ndarray:
+    out = np.zeros(shape, np.uint8)
+    for side, value in (("left", LEFT), ("right", RIGHT)):
+        out[polygon_mask(contours[side], shape) & (out == 0)] = value
+    return out
+
 
 def segment_lung_fields(radiograph: Radiograph, params: LungFieldParameters | None = None,
                         progress=None) -> LungFieldResult:
@@ -374,35 +499,43 @@ def segment_lung_fields(radiograph: Radiograph, params: LungFieldParameters | No
     smoothed = smooth_mask(dark, params.smoothing_mm / spacing)
     initial = two_largest_regions(smoothed, seeds)
     stages = {"initial": initial > 0}
+    vertex_px = params.vertex_spacing_rbar * rbar_px
+    length_px = params.profile_length_rbar * rbar_px
+    sigma_px = params.profile_sigma_mm / spacing
+    min_rise = params.edge_threshold * spacing
+
+    report(0.5, "the paper's discretization and refinement")
+    paper_contours = {side: trace_contour(initial == value, vertex_px) for side, value in (("left", LEFT),
+                                                                                          ("right", RIGHT))}
+    stages["paper_discretized"] = _polygons(paper_contours, image.shape) > 0
+    refined_contours = {side: refine_vertices(image, v, lower_inner_vertices(v, side, image.shape[1]), length_px,
+                                              sigma_px, min_rise) for side, v in paper_contours.items()}
+    stages["paper_refined"] = _polygons(refined_contours, image.shape) > 0
     labels = initial
     if params.edge_snap:
-        report(0.55, "snapping to edges")
+        report(0.6, "snapping to edges")
         labels = snap_to_edges(image, initial, params.edge_sigma_mm / spacing, params.edge_band_rbar * rbar_px)
         stages["edges"] = labels > 0
     report(0.7, "tracing the contours")
-    contours = {}
-    discretized = np.zeros(image.shape, np.uint8)
-    for side, value in (("left", LEFT), ("right", RIGHT)):
-        contours[side] = trace_contour(labels == value, params.vertex_spacing_rbar * rbar_px)
-        discretized[polygon_mask(contours[side], image.shape)] = value
+    contours = {side: trace_contour(labels == value, vertex_px) for side, value in (("left", LEFT), ("right", RIGHT))}
+    discretized = _polygons(contours, image.shape)
     stages["discretized"] = discretized > 0
     final = discretized
-    if params.refine:
-        report(0.85, "refining the lower inner boundary")
-        refined = np.zeros(image.shape, np.uint8)
+    if params.refine and params.profile_refine:
+        report(0.85, "placing the boundary by its profiles")
+        final = np.zeros(image.shape, np.uint8)
         for side, value in (("left", LEFT), ("right", RIGHT)):
-            indices = lower_inner_vertices(contours[side], side, image.shape[1])
-            contours[side] = refine_vertices(image, contours[side], indices, params.profile_length_rbar * rbar_px,
-                                             params.profile_sigma_mm / spacing, params.edge_threshold * spacing)
-            refined[polygon_mask(contours[side], image.shape) & (refined == 0)] = value
-        stages["refined"] = refined > 0
-        final = refined
-    area = float((final > 0).mean())
-    if area > params.max_area_fraction:
-        raise MaskError(f"the lung fields cover {100 * area:.0f} % of the image: not a plausible PA chest image")
-    for value, side in ((LEFT, "left"), (RIGHT, "right")):
-        if not (final == value).any():
-            raise MaskError(f"the {side} lung field is empty")
+            region = refine_by_profiles(image, labels == value, side, params.dense_spacing_mm / spacing, length_px,
+                                        sigma_px, params.rise_fraction, min_rise, params.presmooth_mm / spacing)
+            final[region & (final == 0)] = value
+            contours[side] = trace_contour(final == value, vertex_px)
+        stages["refined"] = final > 0
+    elif params.refine:
+        contours = {side: refine_vertices(image, v, lower_inner_vertices(v, side, image.shape[1]), length_px,
+                                          sigma_px, min_rise) for side, v in contours.items()}
+        final = _polygons(contours, image.shape)
+        stages["refined"] = final > 0
+    check_plausible(image, final, params, rbar_px)
     report(1.0, "lung fields done")
     return LungFieldResult(final, contours, stages, rbar_px, rbar_source,
                            {"mean": threshold, "lowered": lowered}, seeds, list(radiograph.warnings))

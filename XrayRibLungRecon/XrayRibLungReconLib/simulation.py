@@ -35,12 +35,13 @@ BONE_HU = 150.0  # above this HU, bone attenuates more than its density says (ph
 NUMBER_OF_RIBS = 12
 TRUE_RIBS_REACHING_FRONT = 10  # ribs 11-12 float: their ends do not form the front border
 
-# Structure-name groups (TotalSegmentator names, as in the reference CT's structures.csv)
+# Structure-name groups (TotalSegmentator names, as in the reference CT's structures.csv).
+# The subclavian arteries arch over the lung apices: a radiologist's lung field includes
+# that overlap, so they are vessels but not mediastinum.
 MEDIASTINUM = (
-    "heart", "atrial_appendage_left", "aorta", "brachiocephalic_trunk", "subclavian_artery_right",
-    "subclavian_artery_left", "common_carotid_artery_right", "common_carotid_artery_left",
-    "brachiocephalic_vein_left", "brachiocephalic_vein_right", "superior_vena_cava", "inferior_vena_cava",
-    "esophagus", "trachea", "thyroid_gland",
+    "heart", "atrial_appendage_left", "aorta", "brachiocephalic_trunk", "common_carotid_artery_right",
+    "common_carotid_artery_left", "brachiocephalic_vein_left", "brachiocephalic_vein_right", "superior_vena_cava",
+    "inferior_vena_cava", "esophagus", "trachea", "thyroid_gland",
 )
 BELOW_DIAPHRAGM = (
     "spleen", "kidney_right", "kidney_left", "gallbladder", "liver", "stomach", "pancreas",
@@ -49,9 +50,9 @@ BELOW_DIAPHRAGM = (
 )
 BONES = ("sternum", "costal_cartilages", "skull")
 BONE_PREFIXES = ("rib_", "vertebrae_", "sacrum", "humerus_", "scapula_", "clavicula_", "femur_", "hip_")
-CARDIAC_AND_VESSELS = MEDIASTINUM[:12] + (
-    "pulmonary_vein", "portal_vein_and_splenic_vein", "iliac_artery_left", "iliac_artery_right",
-    "iliac_vena_left", "iliac_vena_right",
+CARDIAC_AND_VESSELS = MEDIASTINUM[:10] + (
+    "subclavian_artery_right", "subclavian_artery_left", "pulmonary_vein", "portal_vein_and_splenic_vein",
+    "iliac_artery_left", "iliac_artery_right", "iliac_vena_left", "iliac_vena_right",
 )
 BLOOD_HU = 40.0  # unenhanced blood: chest radiographs are taken without contrast medium
 CONTRAST_HU = 500.0  # soft tissue above this (outside labelled bone) is contrast medium
@@ -421,8 +422,9 @@ def simulate(ct: CTVolume, settings: SimulationSettings | None = None, progress=
                       "voxel_mm": v},
         "truth_definitions": {
             "lung_mask_pa_any": "any lung voxel on the PA ray",
-            "lung_mask_pa": "lung on the ray and not overlapped by heart, great vessels, trachea, oesophagus, "
-                            "spine or organs below the diaphragm; per side the largest region, holes filled",
+            "lung_mask_pa": "lung on the ray and not overlapped by heart, great vessels (not the subclavian "
+                            "arteries over the apices), trachea, oesophagus, spine or organs below the diaphragm; "
+                            "per side the largest region, holes filled",
             "lung_mask_lateral_any": "any lung voxel on the lateral ray",
             "lung_mask_lateral": "lung on the ray and not overlapped by organs below the diaphragm; "
                                  "largest region, holes filled (the heart is overlapped by lung in this view)",

@@ -1,0 +1,142 @@
+"""Lung-field segmentation (method.md section 3) on synthetic PA radiographs with known lungs."""
+
+import json
+
+import numpy as np
+import pytest
+
+from XrayRibLungReconLib import lung_fields as lf
+from XrayRibLungReconLib import scores
+from XrayRibLungReconLib.cli import main
+from XrayRibLungReconLib.errors import XrayReconError
+from XrayRibLungReconLib.radiograph import LATERAL, PA, Radiograph, load_mask_png, save_radiograph
+
+
+def ellipse(shape, centre, radii):
+    rows, cols = np.ogrid[: shape[0], : shape[1]]
+    return ((rows - centre[0]) / radii[0]) ** 2 + ((cols - centre[1]) / radii[1]) ** 2 <= 1
+
+
+def synthetic_pa(spacing_mm=1.0, noise=0.02, seed=0):
+    """A 360 x 330 mm PA phantom: body, two dark lungs, a bright spine and heart, ribs across the lungs."""
+    shape = (int(round(360 / spacing_mm)), int(round(330 / spacing_mm)))
+    scale = 1.0 / spacing_mm
+    image = np.zeros(shape, np.float32)
+    body = ellipse(shape, (200 * scale, 165 * scale), (230 * scale, 150 * scale))
+    image[body] = 0.6
+    right = ellipse(shape, (160 * scale, 100 * scale), (110 * scale, 55 * scale))  # patient's right: image left
+    left = ellipse(shape, (160 * scale, 230 * scale), (110 * scale, 55 * scale))
+    image[right | left] = 0.25
+    for row in np.arange(70, 280, 23) * scale:  # ribs: bright bands across the lungs
+        band = (np.abs(np.arange(shape[0])[:, None] - row) < 4 * scale) & (right | left | body)
+        image[band] += 0.08
+    spine = (np.abs(np.arange(shape[1]) - 165 * scale) < 15 * scale)[None, :] & body
+    image[spine] = 0.85
+    image += np.random.default_rng(seed).normal(0, noise, shape).astype(np.float32)
+    radiograph = Radiograph(image * 1000, (spacing_mm, spacing_mm), PA, "synthetic")
+    return radiograph, left, right
+
+
+@pytest.mark.parametrize("spacing", [0.5, 1.0, 2.0])
+def test_finds_both_lungs_at_every_resolution(spacing):
+    radiograph, left, right = synthetic_pa(spacing)
+    result = lf.segment_lung_fields(radiograph)
+    assert scores.dice(result.labels == lf.LEFT, left) > 0.95
+    assert scores.dice(result.labels == lf.RIGHT, right) > 0.95
+    assert scores.pixel_accuracy(result.mask, left | right) > 0.98
+    assert result.rbar_px == pytest.approx(lf.TYPICAL_RIB_SPACING_MM / spacing)
+
+
+def test_every_stage_is_kept_and_refinement_does_not_hurt():
+    radiograph, left, right = synthetic_pa(1.0)
+    result = lf.segment_lung_fields(radiograph)
+    assert set(result.stages) == {"initial", "paper_discretized", "paper_refined", "edges", "discretized", "refined"}
+    truth = left | right
+    dice = {name: scores.dice(mask, truth) for name, mask in result.stages.items()}
+    assert dice["refined"] >= dice["discretized"] - 0.005
+    assert np.array_equal(result.stages["refined"], result.mask)
+
+
+def test_contours_are_discretized_every_half_rbar_from_the_top():
+    radiograph, left, _ = synthetic_pa(1.0)
+    result = lf.segment_lung_fields(radiograph)
+    vertices = result.contours_px["left"]
+    steps = np.hypot(*np.diff(np.vstack([vertices, vertices[:1]]), axis=0).T)
+    assert np.median(steps) == pytest.approx(0.5 * result.rbar_px, rel=0.25)
+    assert vertices[0, 0] == pytest.approx(vertices[:, 0].min(), abs=1.0)  # starts at the top-most point
+    assert vertices[:, 1].mean() > radiograph.shape[1] / 2  # the patient's left lung is on the image's right
+
+
+def test_the_paper_steps_one_by_one():
+    radiograph, left, right = synthetic_pa(1.0, noise=0.0)
+    image = lf.normalize_intensity(radiograph.pixels)
+    threshold = lf.mean_threshold(image)
+    seeds = lf.find_seeds(image, threshold, 160, 5)
+    assert abs(seeds["spine"][1] - 165) < 3
+    assert right[seeds["right"]] and left[seeds["left"]]
+    lowered = lf.lower_threshold(image, threshold, seeds, 0.005)
+    assert lowered <= threshold
+    dark = lf.clear_border(image < lowered)
+    assert not dark[0].any() and not dark[:, 0].any()
+    labels = lf.two_largest_regions(lf.smooth_mask(dark, 3.0), seeds)
+    assert set(np.unique(labels)) == {0, lf.LEFT, lf.RIGHT}
+
+
+def test_profile_placement_rules():
+    offsets = np.arange(-10, 10.5, 0.5)
+    ramp = np.clip((offsets + 2) / 4, 0, 1) * 0.5 + 0.2  # lung 0.2 until -2, rises to 0.7 at +2
+    assert lf.place_boundary(ramp, offsets, "lateral", 0.1, 0.001) == pytest.approx(2, abs=1)  # top of the ramp
+    assert lf.place_boundary(ramp, offsets, "medial", 0.1, 0.001) == pytest.approx(-1.5, abs=1)  # first rise
+    assert lf.place_boundary(np.full_like(offsets, 0.3), offsets, "up", 0.1, 0.001) is None  # no edge
+
+
+def test_lateral_and_blank_images_are_refused():
+    radiograph, _, _ = synthetic_pa(1.0)
+    lateral = Radiograph(radiograph.pixels, radiograph.spacing_mm, LATERAL, "lateral")
+    with pytest.raises(XrayReconError, match="PA image"):
+        lf.segment_lung_fields(lateral)
+    flat = Radiograph(np.random.default_rng(0).normal(500, 1, (200, 200)), (1.0, 1.0), PA, "noise")
+    with pytest.raises(XrayReconError):
+        lf.segment_lung_fields(flat)
+
+
+def test_inverted_image_is_refused():
+    radiograph, _, _ = synthetic_pa(1.0)
+    inverted = Radiograph(radiograph.pixels.max() - radiograph.pixels, radiograph.spacing_mm, PA, "inverted")
+    with pytest.raises(XrayReconError):
+        lf.segment_lung_fields(inverted)
+
+
+def test_one_lung_only_is_refused():
+    radiograph, left, right = synthetic_pa(1.0, noise=0.0)
+    pixels = radiograph.pixels.copy()
+    pixels[left] = 600  # the left lung is white (e.g. a full effusion)
+    with pytest.raises(XrayReconError):
+        lf.segment_lung_fields(Radiograph(pixels, radiograph.spacing_mm, PA, "one lung"))
+
+
+def test_segment_lungs_command(tmp_path):
+    radiograph, left, right = synthetic_pa(1.0)
+    save_radiograph(tmp_path / "pa.nrrd", radiograph)
+    out = tmp_path / "out"
+    assert main(["--quiet", "segment-lungs", str(tmp_path / "pa.nrrd"), "--out", str(out)]) == 0
+    mask = load_mask_png(out / "lung_mask_pa.png", radiograph.shape)
+    assert scores.dice(mask, left | right) > 0.95
+    contours = json.loads((out / "lung_contours.json").read_text())
+    vertices_px = np.array(contours["contours"]["left"]["vertices_px"])
+    vertices_mm = np.array(contours["contours"]["left"]["vertices_mm"])
+    np.testing.assert_allclose(vertices_mm[:, 0], -(vertices_px[:, 1] + 0.5) * 1.0, atol=1e-2)  # R = -(j+.5)s
+    np.testing.assert_allclose(vertices_mm[:, 2], -(vertices_px[:, 0] + 0.5) * 1.0, atol=1e-2)  # S = -(i+.5)s
+    assert main(["--quiet", "segment-lungs", str(tmp_path / "missing.png"), "--out", str(out)]) == 2
+
+
+@pytest.mark.reference_ct
+def test_reference_pa_lung_fields_reach_the_papers_level(simulated_0p7):
+    """On the simulated reference PA the pipeline beats the paper's reported accuracy (0.9428)."""
+    from XrayRibLungReconLib.radiograph import load_radiograph
+
+    pa = load_radiograph(simulated_0p7 / "pa.nrrd", PA)
+    truth = load_mask_png(simulated_0p7 / "truth" / "lung_mask_pa.png", pa.shape)
+    result = lf.segment_lung_fields(pa)
+    assert scores.pixel_accuracy(result.mask, truth) > 0.9428
+    assert scores.dice(result.mask, truth) > 0.85
