@@ -67,7 +67,7 @@ def test_check_writes_summary(tmp_path, pair, capsys):
     assert summary["inputs"]["PA"]["spacing_mm"] == [0.8, 0.8]
     assert summary["inputs"]["PA"]["size_mm"] == [80.0, 64.0]
     assert summary["inputs"]["lateral"]["size_mm"] == [80.0, 72.0]
-    assert summary["warnings"] == []
+    assert [w for w in summary["warnings"] if "spacing" in w] == []
     written = sitk.ReadImage(str(out / "pa.nrrd"))  # a one-slice volume in the coronal plane of the frame
     assert written.GetSize() == (80, 100, 1)
     assert written.GetSpacing() == pytest.approx((0.8, 0.8, 0.8))
@@ -103,7 +103,7 @@ def test_check_common_spacing_and_png_warning(tmp_path, capsys):
     summary = json.loads((out / "summary.json").read_text())
     assert summary["frame"]["spacing_mm"] == 1.25
     assert summary["frame"]["pa_shape"] == [80, 64]
-    assert len(summary["warnings"]) == 2
+    assert len([w for w in summary["warnings"] if "spacing" in w]) == 2
 
 
 def test_check_missing_file(tmp_path, pair, capsys):

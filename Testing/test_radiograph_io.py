@@ -25,6 +25,11 @@ from XrayRibLungReconLib.radiograph import (
 ROWS, COLS = 70, 90  # not square: a transposition changes the shape
 
 
+def spacing_warnings_of(image):
+    """The spacing warnings (random test images may also draw appearance warnings)."""
+    return [w for w in image.warnings if "spacing" in w]
+
+
 def random_image(seed=0, shape=(ROWS, COLS), high=4096, dtype=np.uint16):
     return np.random.default_rng(seed).integers(0, high, shape).astype(dtype)
 
@@ -81,8 +86,9 @@ def test_png_8bit_values_shape_and_default_spacing_warning(tmp_path):
     assert image.pixels.dtype == np.float32
     np.testing.assert_array_equal(image.pixels, array.astype(np.float32))
     assert image.spacing_mm == (1.0, 1.0)
-    assert len(image.warnings) == 1
-    assert "1 mm" in image.warnings[0] and "spacing" in image.warnings[0]
+    spacing_warnings = spacing_warnings_of(image)
+    assert len(spacing_warnings) == 1
+    assert "1 mm" in spacing_warnings[0]
     assert image.size_mm == (70.0, 90.0)
 
 
@@ -136,7 +142,7 @@ def test_nrrd_2d_anisotropic_spacing_is_row_col(tmp_path):
     write_itk(tmp_path / "pa.nrrd", array, spacing=(0.3, 0.7))  # ITK (x = column, y = row)
     image = load_radiograph(tmp_path / "pa.nrrd", "PA")
     assert image.spacing_mm == pytest.approx((0.7, 0.3))  # (row, col)
-    assert image.warnings == []
+    assert spacing_warnings_of(image) == []
     np.testing.assert_array_equal(image.pixels, array)
     assert image.size_mm == pytest.approx((ROWS * 0.7, COLS * 0.3))
 
@@ -194,7 +200,7 @@ def test_dicom_spacing_from_imager_pixel_spacing(tmp_path):
     path = write_dicom(tmp_path / "pa.dcm", array, imager_spacing=(0.15, 0.2))
     image = load_radiograph(path, "PA")
     assert image.spacing_mm == pytest.approx((0.15, 0.2))
-    assert image.warnings == []
+    assert spacing_warnings_of(image) == []
     np.testing.assert_array_equal(image.pixels, array.astype(np.float32))
 
 
@@ -387,7 +393,7 @@ def test_spacing_override_wins_over_file(tmp_path):
 def test_png_spacing_given_no_warning(tmp_path):
     Image.fromarray(random_image(31, high=256, dtype=np.uint8)).save(tmp_path / "pa.png")
     image = load_radiograph(tmp_path / "pa.png", "PA", spacing_mm=0.4)
-    assert image.spacing_mm == (0.4, 0.4) and image.warnings == []
+    assert image.spacing_mm == (0.4, 0.4) and spacing_warnings_of(image) == []
 
 
 def test_invert_swaps_max_and_min(tmp_path):

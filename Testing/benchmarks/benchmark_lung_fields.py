@@ -57,7 +57,8 @@ def main() -> None:
             results.setdefault(stage, []).append(pair)
             row.append(f"{stage} {pair[0]:.4f}/{pair[1]:.4f}")
         size = f"{sim.pa.shape[1]}x{sim.pa.shape[0]}"
-        print(f"{spacing:7.2f} {rotation:4.0f} {noise:5.2f} {gamma:5.1f} {size:>9} {seconds[-1][1]:6.2f}  " + ", ".join(row))
+        setting = f"{spacing:7.2f} {rotation:4.0f} {noise:5.2f} {gamma:5.1f} {size:>9}"
+        print(f"{setting} {seconds[-1][1]:6.2f}  " + ", ".join(row))
     print("\nstage               paper acc   our acc mean (min)   our Dice mean (min)")
     for stage, pairs in results.items():
         accuracy, dice = np.array(pairs).T

@@ -144,6 +144,8 @@ def load_radiograph(path, view: str, spacing_mm=None, invert: bool = False, flip
         pixels = pixels[:, ::-1]
         history.append("mirrored left-right on request")
     radiograph = Radiograph(np.ascontiguousarray(pixels, dtype=np.float32), spacing, view, path, history, warnings)
+    if not invert and not flip_columns:
+        warnings.extend(appearance_warnings(radiograph))
     for message in warnings:
         logger.warning(message)
     return radiograph
@@ -375,3 +377,38 @@ def load_mask_png(path, shape=None) -> np.ndarray:
     if shape is not None and array.shape != tuple(shape):
         raise MaskError(f"mask {path} is {array.shape[1]} x {array.shape[0]} px, the image is {shape[1]} x {shape[0]}")
     return array > 0
+
+
+def _band_mean(image: np.ndarray, rows: tuple[float, float], cols: tuple[float, float]) -> float:
+    r0, r1 = (int(round(f * image.shape[0])) for f in rows)
+    c0, c1 = (int(round(f * image.shape[1])) for f in cols)
+    return float(np.median(image[r0:r1, c0:c1]))
+
+
+def appearance_warnings(radiograph: Radiograph) -> list[str]:
+    """Warnings when a radiograph looks inverted or mirrored (a cheap check on broad bands).
+
+    PA: the mediastinum and spine (central band) are brighter than the lung bands
+    beside them, and the heart makes the band right of the centre (the patient's
+    left, rows 40-55 %) brighter than the same band left of it. Lateral: the spine side (posterior, the
+    image's right) is brighter than the sternum side.
+    """
+    image = radiograph.pixels
+    name = os.path.basename(radiograph.source) or radiograph.view
+    found = []
+    if radiograph.view == PA:
+        centre = _band_mean(image, (0.3, 0.6), (0.45, 0.55))
+        lungs = 0.5 * (_band_mean(image, (0.3, 0.6), (0.2, 0.35)) + _band_mean(image, (0.3, 0.6), (0.65, 0.8)))
+        if centre < lungs:
+            found.append(f"PA image {name} looks inverted (the lungs are brighter than the mediastinum); "
+                         "use --invert if it stores the lungs bright")
+        elif _band_mean(image, (0.4, 0.55), (0.55, 0.7)) < 0.95 * _band_mean(image, (0.4, 0.55), (0.3, 0.45)):
+            found.append(f"PA image {name} may be mirrored (the heart shadow is on the image's left): "
+                         "check the orientation (or dextrocardia)")
+    else:
+        front = _band_mean(image, (0.3, 0.6), (0.1, 0.35))
+        back = _band_mean(image, (0.3, 0.6), (0.65, 0.9))
+        if front > back * 1.05:
+            found.append(f"lateral image {name} may be mirrored or inverted (the sternum side is brighter than "
+                         "the spine side); use --flip-lateral or --invert")
+    return found
