@@ -140,3 +140,16 @@ def test_reference_pa_lung_fields_reach_the_papers_level(simulated_0p7):
     result = lf.segment_lung_fields(pa)
     assert scores.pixel_accuracy(result.mask, truth) > 0.9428
     assert scores.dice(result.mask, truth) > 0.85
+
+
+def test_fine_images_are_segmented_at_the_working_spacing_and_mapped_back():
+    radiograph, left, right = synthetic_pa(0.5)
+    mapped = lf.segment_lung_fields(radiograph)  # segmented at 1 mm
+    direct = lf.segment_lung_fields(radiograph, lf.LungFieldParameters(working_spacing_mm=None))
+    assert mapped.labels.shape == radiograph.shape
+    assert scores.dice(mapped.mask, direct.mask) > 0.97
+    assert mapped.rbar_px == pytest.approx(direct.rbar_px, rel=1e-6)
+    vertices = mapped.contours_px["left"]  # in the fine image's pixels
+    inside = mapped.labels[np.clip(np.round(vertices[:, 0]).astype(int), 0, radiograph.shape[0] - 1),
+                           np.clip(np.round(vertices[:, 1]).astype(int), 0, radiograph.shape[1] - 1)]
+    assert (inside == lf.LEFT).mean() > 0.5  # the contour runs along the left lung's border

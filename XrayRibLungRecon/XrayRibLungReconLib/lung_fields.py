@@ -52,6 +52,7 @@ class LungFieldParameters:
     dense_spacing_mm: float = 2.0  # spacing of the boundary points placed by their profiles
     rise_fraction: float = 0.1  # a "first rise" is this share of the lung-to-outside contrast
     max_area_fraction: float = 0.7  # a "lung field" larger than this share of the image is refused
+    working_spacing_mm: float | None = 1.0  # finer images are segmented at this spacing, then mapped back
 
 
 @dataclass
@@ -485,6 +486,8 @@ def segment_lung_fields(radiograph: Radiograph, params: LungFieldParameters | No
     if radiograph.view != PA:
         raise InputImageError(f"lung fields are segmented on the PA image, got a {radiograph.view} image")
     spacing = float(np.mean(radiograph.spacing_mm))
+    if params.working_spacing_mm and spacing < 0.95 * params.working_spacing_mm:
+        return _at_working_spacing(radiograph, params, progress)
     rbar_px, rbar_source = estimate_rbar_px(radiograph, params.rbar_mm)
     image = normalize_intensity(radiograph.pixels)
     if params.presmooth_mm > 0:
@@ -539,3 +542,39 @@ def segment_lung_fields(radiograph: Radiograph, params: LungFieldParameters | No
     report(1.0, "lung fields done")
     return LungFieldResult(final, contours, stages, rbar_px, rbar_source,
                            {"mean": threshold, "lowered": lowered}, seeds, list(radiograph.warnings))
+
+
+def _at_working_spacing(radiograph: Radiograph, params: LungFieldParameters, progress) -> LungFieldResult:
+    """Segment a fine image at ``params.working_spacing_mm`` and map the result back to its pixels.
+
+    Lung borders are smooth on the millimetre scale, so a 1 mm working grid loses
+    little and makes a 2048 px image as fast as a 350 px one.
+    """
+    from dataclasses import replace
+
+    coarse = radiograph.resampled(params.working_spacing_mm)
+    coarse.warnings = list(radiograph.warnings)
+    result = segment_lung_fields(coarse, replace(params, working_spacing_mm=None), progress)
+    factor = params.working_spacing_mm / float(np.mean(radiograph.spacing_mm))
+    return _mapped_back(result, coarse.shape, radiograph.shape, factor)
+
+
+def _mapped_back(result: LungFieldResult, coarse_shape, shape, factor: float) -> LungFieldResult:
+    """A result on a coarse grid mapped to the fine grid (``factor`` fine pixels per coarse one)."""
+    rows = np.clip(((np.arange(shape[0]) + 0.5) / factor).astype(int), 0, coarse_shape[0] - 1)
+    cols = np.clip(((np.arange(shape[1]) + 0.5) / factor).astype(int), 0, coarse_shape[1] - 1)
+
+    def back(mask):  # nearest coarse pixel of each fine pixel centre
+        return mask[rows[:, None], cols[None, :]]
+
+    return LungFieldResult(
+        labels=back(result.labels),
+        contours_px={side: (v + 0.5) * factor - 0.5 for side, v in result.contours_px.items()},
+        stages={name: back(mask) for name, mask in result.stages.items()},
+        rbar_px=result.rbar_px * factor,
+        rbar_source=result.rbar_source + f" (segmented at {factor:.3g} x the pixel size)",
+        thresholds=result.thresholds,
+        seeds_px={k: (int(round((r + 0.5) * factor - 0.5)), int(round((c + 0.5) * factor - 0.5)))
+                  for k, (r, c) in result.seeds_px.items()},
+        warnings=result.warnings,
+    )
