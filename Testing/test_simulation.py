@@ -168,7 +168,7 @@ def test_write_simulation_files(phantom, tmp_path):
     write_simulation(sim, tmp_path)
     for name in ("pa.png", "lateral.png", "pa.nrrd", "lateral.nrrd", "meta.json", "truth/lung_mask_pa.png",
                  "truth/lung_mask_pa_any.png", "truth/lung_mask_lateral.png", "truth/lung_mask_lateral_any.png",
-                 "truth/ribs/rib_left_1.png", "truth/lungs.nrrd", "truth/ribs.nrrd",
+                 "truth/ribs/rib_left_1.png", "truth/rib_cage_lateral.png", "truth/lungs.nrrd", "truth/ribs.nrrd",
                  "truth/lateral_points.mrk.json", "truth/rib_seeds.mrk.json"):
         assert (tmp_path / name).is_file(), name
     pa = load_radiograph(tmp_path / "pa.nrrd", "PA")
