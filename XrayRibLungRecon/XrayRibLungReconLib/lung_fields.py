@@ -115,7 +115,9 @@ def _runs(values: np.ndarray) -> list[tuple[int, int]]:
 
 def find_seeds(image: np.ndarray, threshold: float, row: int, min_run_px: float):
     """Step 2: on ``row``, the bright run nearest the centre is the spine; the dark runs
-    just left and right of it are seeds inside the two lungs.
+    left and right of it are seeds inside the two lungs (the widest on each side, at the
+    darkest pixel of its half next to the spine, so neither a narrow gap beside the spine or
+    heart nor the air outside the body is taken).
 
     Returns ``{'spine': (row, col), 'right': (row, col), 'left': (row, col)}`` (the
     patient's right lung is on the image's left) or ``None`` if the row does not cross
@@ -132,12 +134,22 @@ def find_seeds(image: np.ndarray, threshold: float, row: int, min_run_px: float)
     right_of = [run for run in dark_runs if run[0] >= spine[1]]
     if not left_of or not right_of:
         return None
-    image_left, image_right = left_of[-1], right_of[0]
-    return {
-        "spine": (row, int((spine[0] + spine[1]) // 2)),
-        "right": (row, int((image_left[0] + image_left[1]) // 2)),
-        "left": (row, int((image_right[0] + image_right[1]) // 2)),
-    }
+    width = image.shape[1]
+
+    def lung_run(runs):
+        """The widest dark run not reaching the image's side (that is air outside the body);
+        if every run reaches it (lung and air merged), the widest one."""
+        inner = [run for run in runs if run[0] > 0 and run[1] < width]
+        return max(inner or runs, key=lambda run: run[1] - run[0])
+
+    def darkest(run, toward_spine_at_end):
+        """The darkest pixel of the run's half next to the spine (air outside lies at the far end)."""
+        middle = (run[0] + run[1]) // 2
+        start, stop = (middle, run[1]) if toward_spine_at_end else (run[0], middle + 1)
+        return (row, int(start + np.argmin(image[row, start:stop])))
+
+    return {"spine": (row, int((spine[0] + spine[1]) // 2)),
+            "right": darkest(lung_run(left_of), True), "left": darkest(lung_run(right_of), False)}
 
 
 def seeds_on_middle_rows(image: np.ndarray, threshold: float, params: LungFieldParameters, rbar_px: float):
