@@ -16,6 +16,7 @@ set(MODULE_PYTHON_SCRIPTS
   ${MODULE_NAME}Lib/points.py
   ${MODULE_NAME}Lib/lung_fields.py
   ${MODULE_NAME}Lib/lateral_borders.py
+  ${MODULE_NAME}Lib/ribs.py
   ${MODULE_NAME}Lib/cli.py
   ${MODULE_NAME}Lib/mrml.py
   ${MODULE_NAME}Lib/logic.py

@@ -19,10 +19,12 @@ from PIL import Image
 from XrayRibLungReconLib.cli import main
 
 HERE = Path(__file__).resolve().parent
-KEEP = ["meta.json", "truth/rib_cage_lateral.png", "truth/lung_mask_pa.png", "truth/lung_mask_pa_any.png", "truth/lung_mask_pa_left.png",
-        "truth/lung_mask_pa_right.png", "truth/lung_mask_lateral.png", "truth/lung_mask_lateral_any.png",
-        "truth/lateral_points.mrk.json", "truth/lateral_points.csv", "truth/rib_seeds.mrk.json",
-        "truth/rib_seeds.csv"]
+KEEP = [
+    "meta.json", "truth/rib_cage_lateral.png", "truth/lung_mask_pa.png", "truth/lung_mask_pa_any.png",
+    "truth/lung_mask_pa_left.png", "truth/lung_mask_pa_right.png", "truth/lung_mask_lateral.png",
+    "truth/lung_mask_lateral_any.png", "truth/lateral_points.mrk.json", "truth/lateral_points.csv",
+    "truth/rib_seeds.mrk.json", "truth/rib_seeds.csv",
+]
 
 
 def thumbnail(png: Path, target: Path) -> None:

@@ -150,6 +150,21 @@ def run_segment_lungs(args) -> int:
     return 0
 
 
+def run_measure_ribs(args) -> int:
+    """Rib measurements (method.md section 1) from rib masks: ``measurements.json``."""
+    from .ribs import load_rib_masks, measure_ribs
+
+    result = measure_ribs(load_rib_masks(args.rib_masks), args.spacing)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    result.write_json(out / "measurements.json")
+    for name, reason in result.skipped.items():
+        print(f"warning: {name} left out: {reason}", file=sys.stderr)
+    rbar = f"rbar {result.rbar_mm:.1f} mm" if result.spacings_px else "no rbar (no two consecutive ribs)"
+    print(f"measured {len(result.ribs)} ribs, {rbar}; wrote {out / 'measurements.json'}")
+    return 0
+
+
 def run_check(args) -> int:
     """Load both views, check them, place them in the image frame and write what was found."""
     import numpy as np
@@ -249,6 +264,12 @@ def build_parser() -> argparse.ArgumentParser:
     lungs.add_argument("--rbar", type=float, help="mean rib spacing (mm), if known")
     lungs.add_argument("--stages", action="store_true", help="also write every stage's mask")
     lungs.set_defaults(run=run_segment_lungs)
+
+    measure = commands.add_parser("measure-ribs", help="rib spacing and radii (method.md section 1) from rib masks")
+    measure.add_argument("--rib-masks", required=True, help="folder of rib_<side>_<n>.png, or a .seg.nrrd")
+    measure.add_argument("--spacing", type=float, required=True, help="PA pixel spacing (mm) of the masks")
+    measure.add_argument("--out", required=True, help="output folder")
+    measure.set_defaults(run=run_measure_ribs)
 
     check = commands.add_parser("check", help="load and check a PA + lateral pair and place it in the image frame")
     _add_pair_options(check)
