@@ -1,9 +1,10 @@
 """The module logic: one public method per pipeline stage, no Qt.
 
 Runs inside 3D Slicer (the ``XrayRibLungRecon`` module widget drives it) and in
-plain Python with ``slicer-core`` once ``slicer.mrmlScene`` is set. For now it
-has the first stage: loading a PA + lateral pair and placing both images in
-the common image frame (``geometry.md``).
+plain Python with ``slicer-core`` once ``slicer.mrmlScene`` is set. Stages so
+far: placing a PA + lateral pair in the common image frame (``geometry.md``),
+the PA lung fields, rib measurements from a rib segmentation, and the lateral
+rib-cage borders from markups points.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ logger = logging.getLogger(__name__)
 FRAME_ATTRIBUTE = mrml.FRAME_ATTRIBUTE
 VIEW_ATTRIBUTE = mrml.VIEW_ATTRIBUTE
 HISTORY_ATTRIBUTE = "XrayRibLungRecon.History"
+LUNG_COLORS = {"lung_left": (0.35, 0.65, 0.95), "lung_right": (0.95, 0.55, 0.35)}
 
 
 class XrayRibLungReconLogic(ScriptedLoadableModuleLogic):
@@ -228,6 +230,67 @@ class XrayRibLungReconLogic(ScriptedLoadableModuleLogic):
             lateralOffsetMm=float(getattr(parameterNode, "lateralOffsetMm", 0.0)),
             commonSpacingMm=commonSpacingMm if commonSpacingMm > 0 else None,
         )
+
+    # --- stage 1: lung fields ---------------------------------------------------------
+    def segmentLungFields(self, paNode, segmentationNode=None, rbarMm=None):
+        """Segment the PA lung fields into ``segmentationNode`` (created when ``None``) as the
+        segments ``lung_left`` and ``lung_right``. Returns ``(segmentationNode, LungFieldResult)``."""
+        from .lung_fields import LEFT, RIGHT, LungFieldParameters, segment_lung_fields
+
+        if paNode is None:
+            raise InputImageError("select the PA image: the lung fields are segmented on it")
+        pa = mrml.radiographFromVolumeNode(paNode, PA)
+        result = segment_lung_fields(pa, LungFieldParameters(rbar_mm=rbarMm), self._progress)
+        masks = {"lung_left": result.labels == LEFT, "lung_right": result.labels == RIGHT}
+        if segmentationNode is None:
+            segmentationNode = paNode.GetScene().AddNewNodeByClass(
+                "vtkMRMLSegmentationNode", paNode.GetScene().GenerateUniqueName("Lung fields"))
+        mrml.masksToSegmentationNode(masks, paNode, segmentationNode=segmentationNode, colors=LUNG_COLORS)
+        self._log(f"Lung fields: rbar {result.rbar_source}")
+        return segmentationNode, result
+
+    # --- stage 2: rib measurements ------------------------------------------------------
+    def measureRibs(self, ribSegmentationNode, paNode, tableNode=None):
+        """Measure the ribs segmented in ``ribSegmentationNode`` (segments ``rib_left_<n>`` /
+        ``rib_right_<n>`` on the PA slice) into a table node (one row per rib).
+        Returns ``(tableNode, RibMeasurements)``; ribs left out are logged with the reason."""
+        from .ribs import RIB_NAME, measure_ribs
+
+        if paNode is None or ribSegmentationNode is None:
+            raise InputImageError("select the PA image and the rib segmentation to measure the ribs")
+        masks = {name: mask for name, mask in mrml.segmentationNodeToMasks(ribSegmentationNode, paNode).items()
+                 if RIB_NAME.match(name)}
+        if not masks:
+            raise InputImageError(f"segmentation '{ribSegmentationNode.GetName()}' has no segment named "
+                                  "rib_left_<n> or rib_right_<n>")
+        spacing = float(min(paNode.GetSpacing()[:2]))
+        result = measure_ribs(masks, spacing)
+        rows = [{"rib": name, "Sr_mm": rib.bone_radius_px * spacing, "R_mm": rib.rib_radius_px * spacing,
+                 "lateral_row_px": rib.outermost_px[0], "lateral_col_px": rib.outermost_px[1]}
+                for name, rib in result.ribs.items()]
+        tableNode = mrml.tableFromRows(rows, paNode.GetScene(), "Rib measurements", tableNode)
+        if result.spacings_px:
+            tableNode.SetAttribute("XrayRibLungRecon.rbarMm", f"{result.rbar_mm:.3f}")
+        for name, reason in result.skipped.items():
+            self._log(f"{name} left out: {reason}", logging.WARNING)
+        return tableNode, result
+
+    # --- stage 3: lateral rib-cage borders ---------------------------------------------
+    def fitLateralBorders(self, pointsNode, lateralNode, rearCurveNode=None, frontCurveNode=None):
+        """B-spline rear and front borders through the points of ``pointsNode`` (labels ``P<n>``
+        and ``A``/``A<n>``, placed on the lateral image) as two locked curve nodes.
+        Returns ``(rearCurveNode, frontCurveNode, curves)``."""
+        from .lateral_borders import lateral_borders
+
+        frame = mrml.imageFrameFromNode(lateralNode) if lateralNode is not None else None
+        if frame is None:
+            raise InputImageError("place the PA and lateral images in the image frame first")
+        points = mrml.markupsNodeToPoints(pointsNode, frame, LATERAL)
+        curves = lateral_borders(points, frame.lateral_shape)
+        scene = lateralNode.GetScene()
+        rearCurveNode = mrml.curveToMarkupsNode(curves["rear"].ras(frame), scene, "Rear border", rearCurveNode)
+        frontCurveNode = mrml.curveToMarkupsNode(curves["front"].ras(frame), scene, "Front border", frontCurveNode)
+        return rearCurveNode, frontCurveNode, curves
 
     @staticmethod
     def imageFrameFromNode(node) -> ImageFrame | None:

@@ -1,4 +1,4 @@
-"""MRML adapters: radiographs and frame volumes to and from volume nodes.
+"""MRML adapters: radiographs, frame volumes, segmentations, markups and tables.
 
 The only module of the core that touches MRML. It uses MRML and VTK APIs only,
 so it runs inside 3D Slicer and in plain Python with the ``slicer-core`` wheel.
@@ -25,6 +25,12 @@ from .geometry import ImageFrame, check_spacing, volume_ijk_to_ras
 from .radiograph import Radiograph, normalize_view
 
 __all__ = [
+    "curveToMarkupsNode",
+    "markupsNodeToPoints",
+    "masksToSegmentationNode",
+    "pointsToMarkupsNode",
+    "segmentationNodeToMasks",
+    "tableFromRows",
     "FRAME_ATTRIBUTE",
     "VIEW_ATTRIBUTE",
     "frameVolumeToNode",
@@ -254,3 +260,152 @@ def imageFrameFromNode(node) -> ImageFrame | None:
         return ImageFrame.from_dict(json.loads(text))
     except (ValueError, KeyError, TypeError) as exc:
         raise GeometryError(f"node '{node.GetName()}' has an unreadable {FRAME_ATTRIBUTE} attribute: {exc}") from exc
+
+
+# --- segmentations: one segment per lung field or rib -------------------------------------------
+
+def masksToSegmentationNode(masks: dict, referenceVolumeNode, scene=None, segmentationNode=None, colors=None):
+    """Put 2D masks ``{name: bool (rows, cols)}`` on ``referenceVolumeNode``'s slice into a
+    segmentation node, one segment per mask (masks may overlap, e.g. ribs), replacing
+    segments of the same name. The Segment Editor can then correct them."""
+    import slicer
+
+    scene = scene or referenceVolumeNode.GetScene()
+    segmentationNode = _newOrExistingNode(scene, segmentationNode, "vtkMRMLSegmentationNode", "Segmentation")
+    segmentationNode.CreateDefaultDisplayNodes()
+    segmentationNode.SetReferenceImageGeometryParameterFromVolumeNode(referenceVolumeNode)
+    segmentation = segmentationNode.GetSegmentation()
+    matrix = vtkMatrixOf(referenceVolumeNode)
+    logic = slicer.modules.segmentations.logic()
+    for name, mask in masks.items():
+        mask = np.asarray(mask, bool)
+        if mask.ndim != 2:
+            raise GeometryError(f"mask {name} must be 2D, got shape {mask.shape}")
+        existing = segmentation.GetSegmentIdBySegmentName(name)
+        if existing:
+            segmentation.RemoveSegment(existing)
+        labelmap = scene.AddNewNodeByClass("vtkMRMLLabelMapVolumeNode", name)
+        try:
+            slicer.util.updateVolumeFromArray(labelmap, mask[np.newaxis].astype(np.uint8))
+            labelmap.SetIJKToRASMatrix(matrix)
+            before = segmentation.GetNumberOfSegments()
+            if not logic.ImportLabelmapToSegmentationNode(labelmap, segmentationNode):
+                raise GeometryError(f"could not add segment {name} to '{segmentationNode.GetName()}'")
+            if segmentation.GetNumberOfSegments() == before:  # an empty mask adds no segment
+                segmentId = segmentation.AddEmptySegment(name, name)
+            else:
+                segmentId = segmentation.GetNthSegmentID(before)
+            segment = segmentation.GetSegment(segmentId)
+            segment.SetName(name)
+            if colors and name in colors:
+                segment.SetColor(*colors[name])
+        finally:
+            scene.RemoveNode(labelmap)
+    return segmentationNode
+
+
+def segmentationNodeToMasks(segmentationNode, referenceVolumeNode, names=None) -> dict:
+    """2D masks ``{segment name: bool (rows, cols)}`` of a segmentation on the reference slice."""
+    import slicer
+
+    if segmentationNode is None:
+        raise GeometryError("no segmentation node given")
+    segmentation = segmentationNode.GetSegmentation()
+    masks = {}
+    for index in range(segmentation.GetNumberOfSegments()):
+        segmentId = segmentation.GetNthSegmentID(index)
+        name = segmentation.GetSegment(segmentId).GetName()
+        if names is not None and name not in names:
+            continue
+        array = slicer.util.arrayFromSegmentBinaryLabelmap(segmentationNode, segmentId, referenceVolumeNode)
+        if array is None:
+            masks[name] = np.zeros(volumeNodeToArray(referenceVolumeNode)[0].shape[1:], bool)
+            continue
+        if array.shape[0] != 1:
+            raise GeometryError(f"segment {name} spans {array.shape[0]} slices of '{referenceVolumeNode.GetName()}'")
+        masks[name] = array[0] > 0
+    return masks
+
+
+def vtkMatrixOf(volumeNode):
+    """The IJK-to-RAS ``vtkMatrix4x4`` of a volume node."""
+    import vtk
+
+    matrix = vtk.vtkMatrix4x4()
+    volumeNode.GetIJKToRASMatrix(matrix)
+    return matrix
+
+
+# --- markups: points on a radiograph, border curves --------------------------------------------
+
+def pointsToMarkupsNode(points_px: dict, frame: ImageFrame, view: str, scene, name: str, node=None):
+    """A fiducial node with one control point per ``{label: (row, col)}`` on the view's plane."""
+    import vtk
+
+    from .points import pixels_to_ras
+
+    node = _newOrExistingNode(scene, node, "vtkMRMLMarkupsFiducialNode", name)
+    node.RemoveAllControlPoints()
+    for label, ras in pixels_to_ras(points_px, frame, view).items():
+        node.AddControlPoint(vtk.vtkVector3d(*np.asarray(ras, float).ravel()), label)
+    return node
+
+
+def markupsNodeToPoints(node, frame: ImageFrame, view: str) -> dict:
+    """``{label: (row, col)}`` of a fiducial node's defined points; a point off the view's plane
+    (placed on the other image) is an error naming it."""
+    from .points import ras_to_pixels
+
+    if node is None:
+        raise GeometryError("no points node given")
+    points = {}
+    for index in range(node.GetNumberOfControlPoints()):
+        if not node.GetNthControlPointPositionStatus(index) == node.PositionDefined:
+            continue
+        label = node.GetNthControlPointLabel(index) or f"{node.GetName()}-{index + 1}"
+        if label in points:
+            raise GeometryError(f"points '{node.GetName()}': label {label} appears twice")
+        position = [0.0, 0.0, 0.0]
+        node.GetNthControlPointPositionWorld(index, position)
+        points[label] = np.array(position)
+    return ras_to_pixels(points, frame, view, source=f"points '{node.GetName()}'")
+
+
+def curveToMarkupsNode(ras_points: np.ndarray, scene, name: str, node=None, every: int = 5):
+    """A curve node through every ``every``-th point of a sampled curve (and its last one),
+    interpolated linearly so it shows exactly the curve that was computed."""
+    import vtk
+
+    node = _newOrExistingNode(scene, node, "vtkMRMLMarkupsCurveNode", name)
+    node.RemoveAllControlPoints()
+    node.SetCurveTypeToLinear()
+    chosen = list(range(0, len(ras_points), max(1, every)))
+    if chosen and chosen[-1] != len(ras_points) - 1:
+        chosen.append(len(ras_points) - 1)
+    for index in chosen:
+        node.AddControlPoint(vtk.vtkVector3d(*np.asarray(ras_points[index], float)))
+    node.SetLocked(True)
+    return node
+
+
+def tableFromRows(rows: list[dict], scene, name: str, node=None):
+    """A table node with one row per dict (columns in the order of the first row's keys)."""
+    import vtk
+
+    node = _newOrExistingNode(scene, node, "vtkMRMLTableNode", name)
+    table = node.GetTable()
+    table.Initialize()
+    if not rows:
+        return node
+    for key in rows[0]:
+        numeric = all(isinstance(row.get(key), (int, float)) for row in rows)
+        column = vtk.vtkDoubleArray() if numeric else vtk.vtkStringArray()
+        column.SetName(key)
+        table.AddColumn(column)
+    table.SetNumberOfRows(len(rows))
+    for r, row in enumerate(rows):
+        for c, key in enumerate(rows[0]):
+            value = row.get(key)
+            table.SetValue(r, c, vtk.vtkVariant(float(value) if isinstance(value, (int, float)) else str(value)))
+    node.Modified()
+    return node

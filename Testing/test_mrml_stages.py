@@ -1,0 +1,89 @@
+"""The logic's stage methods on real slicer-core nodes, with the simulated sample pair (offline)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("slicer", reason="slicer-core is not installed (pip install -e '.[test]')")
+
+from XrayRibLungReconLib import mrml  # noqa: E402
+from XrayRibLungReconLib.errors import GeometryError, XrayReconError  # noqa: E402
+from XrayRibLungReconLib.logic import XrayRibLungReconLogic  # noqa: E402
+from XrayRibLungReconLib.points import read_points_csv  # noqa: E402
+from XrayRibLungReconLib.ribs import load_rib_masks, measure_ribs  # noqa: E402
+
+SAMPLE = Path(__file__).resolve().parents[1] / "Resources" / "SampleData"
+
+
+@pytest.fixture
+def placed_pair(mrml_scene):
+    logic = XrayRibLungReconLogic()
+    pa, lateral, frame = logic.loadRadiographPair(SAMPLE / "XrayRibLungRecon-PA.nrrd",
+                                                  SAMPLE / "XrayRibLungRecon-Lateral.nrrd")
+    return logic, pa, lateral, frame
+
+
+def test_lung_fields_become_two_segments(placed_pair):
+    logic, pa, _, _ = placed_pair
+    segmentation, result = logic.segmentLungFields(pa)
+    masks = mrml.segmentationNodeToMasks(segmentation, pa)
+    assert sorted(masks) == ["lung_left", "lung_right"]
+    assert np.array_equal(masks["lung_left"], result.labels == 1)
+    assert np.array_equal(masks["lung_right"], result.labels == 2)
+    again, _ = logic.segmentLungFields(pa, segmentationNode=segmentation)  # rerun replaces, not duplicates
+    assert again is segmentation and segmentation.GetSegmentation().GetNumberOfSegments() == 2
+
+
+def test_rib_segments_are_measured_into_a_table(placed_pair):
+    logic, pa, _, _ = placed_pair
+    truth = load_rib_masks(SAMPLE / "truth" / "ribs", (475, 514))
+    ribs = mrml.masksToSegmentationNode(truth, pa)
+    assert ribs.GetSegmentation().GetNumberOfSegments() == len(truth)
+    back = mrml.segmentationNodeToMasks(ribs, pa)
+    assert all(np.array_equal(back[name], truth[name]) for name in truth)  # overlapping ribs survive
+    table, result = logic.measureRibs(ribs, pa)
+    expected = measure_ribs(truth, 0.7)
+    assert table.GetNumberOfRows() == len(expected.ribs)
+    assert float(table.GetAttribute("XrayRibLungRecon.rbarMm")) == pytest.approx(expected.rbar_mm, abs=1e-3)
+    column = [table.GetTable().GetValueByName(r, "rib").ToString() for r in range(table.GetNumberOfRows())]
+    assert column == list(expected.ribs)
+    with pytest.raises(XrayReconError, match="rib_left"):
+        logic.measureRibs(mrml.masksToSegmentationNode({"lung": truth["rib_left_3"]}, pa), pa)
+
+
+def test_lateral_points_give_border_curves(placed_pair, mrml_scene):
+    logic, _, lateral, frame = placed_pair
+    points = read_points_csv(SAMPLE / "truth" / "lateral_points.csv")
+    node = mrml.pointsToMarkupsNode(points, frame, "lateral", mrml_scene, "Lateral points")
+    read_back = mrml.markupsNodeToPoints(node, frame, "lateral")
+    assert sorted(read_back) == sorted(points)
+    for label, point in points.items():
+        np.testing.assert_allclose(read_back[label], point, atol=1e-6)
+    rear, front, curves = logic.fitLateralBorders(node, lateral)
+    assert rear.IsA("vtkMRMLMarkupsCurveNode") and rear.GetLocked()
+    first = np.array(rear.GetNthControlPointPositionWorld(0))
+    np.testing.assert_allclose(first, curves["rear"].ras(frame)[0], atol=1e-6)
+    row, col = frame.ras_to_lateral_pixel(np.array(front.GetNthControlPointPositionWorld(3)))
+    assert curves["front"].col_at(row) == pytest.approx(col, abs=1e-6)
+
+
+def test_points_placed_on_the_pa_image_are_refused(placed_pair, mrml_scene):
+    logic, _, lateral, frame = placed_pair
+    points = read_points_csv(SAMPLE / "truth" / "lateral_points.csv")
+    on_pa = mrml.pointsToMarkupsNode(points, frame, "PA", mrml_scene, "Wrong image")
+    with pytest.raises(GeometryError, match="off the lateral image's plane"):
+        logic.fitLateralBorders(on_pa, lateral)
+
+
+def test_stages_need_their_inputs(placed_pair, mrml_scene):
+    logic, pa, _, _ = placed_pair
+    with pytest.raises(XrayReconError, match="PA image"):
+        logic.segmentLungFields(None)
+    unplaced = mrml_scene.AddNewNodeByClass("vtkMRMLScalarVolumeNode", "not placed")
+    with pytest.raises(XrayReconError, match="image frame first"):
+        logic.fitLateralBorders(mrml_scene.AddNewNodeByClass("vtkMRMLMarkupsFiducialNode"), unplaced)
+    with pytest.raises(XrayReconError, match="rib segmentation"):
+        logic.measureRibs(None, pa)
