@@ -388,7 +388,7 @@ def simulate(ct: CTVolume, settings: SimulationSettings | None = None, progress=
     report(0.75, "clicks of a careful user")
     rib_seeds = _rib_seeds(rib_masks)
     lateral_points = _lateral_points(ribs_lateral)
-    if ribs_lateral:  # the bony rib cage on the lateral image: its per-row extremes are the true borders
+    if ribs_lateral:  # the bony rib cage on the lateral image, for the lateral-border benchmarks
         truth_masks["rib_cage_lateral"] = np.logical_or.reduce(list(ribs_lateral.values()))
 
     report(0.85, "3D truth in the image frame")
@@ -432,8 +432,8 @@ def simulate(ct: CTVolume, settings: SimulationSettings | None = None, progress=
                                  "largest region, holes filled (the heart is overlapped by lung in this view)",
             "lateral_points": "P<n>: rear-most pixel of rib n (both sides) on the lateral image; A<n>: front-most "
                               f"pixel of rib n for ribs 1-{TRUE_RIBS_REACHING_FRONT}",
-            "rib_cage_lateral": "all ribs projected on the lateral image; per row, its front-most and rear-most "
-                                "pixels are the true front and rear borders of the bony rib cage",
+            "rib_cage_lateral": "all ribs projected on the lateral image (the bony rib cage seen from the side); "
+                                "its outline is scalloped between ribs, so compare borders with care",
             "rib_seeds": "L<n>/R<n>: the thickest spot of the lateral arc (outer fifth) of rib n on the PA image",
         },
         "lung_fraction_hidden_on_pa": hidden_fraction,
