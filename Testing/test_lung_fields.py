@@ -50,7 +50,9 @@ def test_finds_both_lungs_at_every_resolution(spacing):
 def test_every_stage_is_kept_and_refinement_does_not_hurt():
     radiograph, left, right = synthetic_pa(1.0)
     result = lf.segment_lung_fields(radiograph)
-    assert set(result.stages) == {"initial", "paper_discretized", "paper_refined", "edges", "discretized", "refined"}
+    assert set(result.stages) == {"initial", "paper_discretized", "paper_refined", "discretized", "refined"}
+    snapped = lf.segment_lung_fields(radiograph, lf.LungFieldParameters(edge_snap=True))
+    assert "edges" in snapped.stages and scores.dice(snapped.stages["edges"], left | right) > 0.95
     truth = left | right
     dice = {name: scores.dice(mask, truth) for name, mask in result.stages.items()}
     assert dice["refined"] >= dice["discretized"] - 0.005
@@ -150,6 +152,10 @@ def test_fine_images_are_segmented_at_the_working_spacing_and_mapped_back():
     assert scores.dice(mapped.mask, direct.mask) > 0.97
     assert mapped.rbar_px == pytest.approx(direct.rbar_px, rel=1e-6)
     vertices = mapped.contours_px["left"]  # in the fine image's pixels
-    inside = mapped.labels[np.clip(np.round(vertices[:, 0]).astype(int), 0, radiograph.shape[0] - 1),
-                           np.clip(np.round(vertices[:, 1]).astype(int), 0, radiograph.shape[1] - 1)]
-    assert (inside == lf.LEFT).mean() > 0.5  # the contour runs along the left lung's border
+    from scipy import ndimage
+
+    region = mapped.labels == lf.LEFT
+    to_boundary = ndimage.distance_transform_edt(region) + ndimage.distance_transform_edt(~region)
+    rows = np.clip(np.round(vertices[:, 0]).astype(int), 0, radiograph.shape[0] - 1)
+    cols = np.clip(np.round(vertices[:, 1]).astype(int), 0, radiograph.shape[1] - 1)
+    assert np.median(to_boundary[rows, cols]) <= 2.0  # the contour runs along the left lung's border

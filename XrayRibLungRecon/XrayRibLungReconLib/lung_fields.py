@@ -4,9 +4,12 @@ The paper's steps, each a function: mean threshold; spine and lung seeds on the
 middle row; threshold lowering until no dark path joins a seed to the border; border
 clearing; Gaussian smoothing and re-threshold; the two largest regions; boundary
 tracing from the top-most pixel with a vertex every ``rbar / 2``; normal-profile
-refinement of the lower inner boundary. **Beyond** the paper, a marker-based
-watershed on the gradient magnitude moves the coarse threshold boundary to the
-strongest edge before the boundary is traced (``LungFieldParameters.edge_snap``).
+refinement of the lower inner boundary. **Beyond** the paper, every boundary point
+(not only the lower inner ones) is placed by its own intensity profile with a rule for
+the part of the lung it faces (``place_boundary``), and images finer than 1 mm are
+segmented on a 1 mm grid. A marker watershed on the gradient magnitude
+(``LungFieldParameters.edge_snap``) is kept as an option; on the simulated sweep it made
+the profile placement worse, so it is off by default.
 
 Lengths are in mm (converted with the pixel spacing) or in units of ``rbar``, the
 mean rib spacing, so results do not depend on resolution. Before the ribs are
@@ -40,14 +43,14 @@ class LungFieldParameters:
     seed_row_fraction: float = 0.5  # the seed row, as a fraction of the image height
     min_seed_run_rbar: float = 0.4  # a dark run must be this wide to seed a lung
     smoothing_mm: float = 3.0  # step 5: Gaussian sigma of the mask smoothing
-    edge_snap: bool = True  # beyond: watershed on the gradient from the thresholded regions
+    edge_snap: bool = False  # beyond: watershed on the gradient first (measured: worse before profiles)
     edge_sigma_mm: float = 2.0  # gradient scale of the watershed
     edge_band_rbar: float = 0.6  # how far the watershed may move the boundary, in rbar
     vertex_spacing_rbar: float = 0.5  # step 6: one contour vertex every rbar / 2
     refine: bool = True  # step 7
-    profile_length_rbar: float = 0.5  # half-length of each normal profile
-    profile_sigma_mm: float = 1.5  # Gaussian smoothing of the profile
-    edge_threshold: float = 0.02  # minimal intensity change per mm (normalised) to move a vertex
+    profile_length_rbar: float = 1.0  # half-length of each normal profile
+    profile_sigma_mm: float = 1.0  # Gaussian smoothing of the profile
+    edge_threshold: float = 0.005  # minimal intensity change per mm (normalised) to move a vertex
     profile_refine: bool = True  # beyond: place every boundary point by its own profile (see place_boundary)
     dense_spacing_mm: float = 2.0  # spacing of the boundary points placed by their profiles
     rise_fraction: float = 0.1  # a "first rise" is this share of the lung-to-outside contrast
@@ -391,9 +394,8 @@ def place_boundary(profile: np.ndarray, offsets: np.ndarray, kind: str, rise_fra
                    blur_px: float = 0.0):
     """Where the lung ends on one outward intensity profile (dark lung inside, bright outside).
 
-    - chest wall ('lateral'): the lung thins out to nothing, so it ends where the rise
-      ends (the top of the ramp);
-    - apex ('up'): at the steepest rise (clavicles and first ribs blur the ramp);
+    - chest wall and apex ('lateral', 'up'): the lung thins out to nothing, so it ends
+      where the rise ends (the top of the ramp);
     - mediastinum and diaphragm ('medial', 'down'): silhouettes, so the lung ends
       where the intensity first rises above the lung's own level by ``rise_fraction``
       of the lung-to-outside contrast.
@@ -407,17 +409,15 @@ def place_boundary(profile: np.ndarray, offsets: np.ndarray, kind: str, rise_fra
 
     ramp_end = 1.665 * blur_px
     first_rise = -np.sqrt(2.0) * erfinv(2.0 * rise_fraction - 1.0) * blur_px
-    rise = np.gradient(profile)
+    rise = np.gradient(profile, offsets)  # per pixel
     steepest = int(np.argmax(rise))
     if rise[steepest] < min_rise:
         return None
-    if kind == "lateral":
+    if kind in ("lateral", "up"):
         end = steepest
         while end < len(rise) - 1 and rise[end] > 0.25 * rise[steepest]:
             end += 1
         return max(offsets[steepest], offsets[end] - ramp_end)
-    if kind == "up":
-        return offsets[steepest]
     deep = offsets < 0.5 * offsets[0]
     lung = float(np.median(profile[deep])) if deep.any() else float(profile[0])
     level = lung + max(rise_fraction * (float(profile[-1]) - lung), min_rise)
@@ -492,7 +492,7 @@ def _polygons(contours: dict, shape) -> np.ndarray:
 
 def segment_lung_fields(radiograph: Radiograph, params: LungFieldParameters | None = None,
                         progress=None) -> LungFieldResult:
-    """Segment both lung fields of a PA radiograph (method.md section 3, plus edge snapping)."""
+    """Segment both lung fields of a PA radiograph (method.md section 3, and beyond it)."""
     params = params or LungFieldParameters()
     report = progress or (lambda fraction, message: None)
     if radiograph.view != PA:
