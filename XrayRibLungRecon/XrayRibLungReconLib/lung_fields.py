@@ -42,7 +42,7 @@ class LungFieldParameters:
     threshold_step: float = 0.005  # threshold lowering step, fraction of the normalised range
     seed_row_fraction: float = 0.5  # the seed row, as a fraction of the image height
     min_seed_run_rbar: float = 0.4  # a dark run must be this wide to seed a lung
-    smoothing_mm: float = 3.0  # step 5: Gaussian sigma of the mask smoothing
+    smoothing_mm: float = 5.0  # step 5: Gaussian sigma of the mask smoothing
     edge_snap: bool = False  # beyond: watershed on the gradient first (measured: worse before profiles)
     edge_sigma_mm: float = 2.0  # gradient scale of the watershed
     edge_band_rbar: float = 0.6  # how far the watershed may move the boundary, in rbar
