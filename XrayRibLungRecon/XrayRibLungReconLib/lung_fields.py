@@ -51,6 +51,8 @@ class LungFieldParameters:
     profile_length_rbar: float = 1.0  # half-length of each normal profile
     profile_sigma_mm: float = 1.0  # Gaussian smoothing of the profile
     edge_threshold: float = 0.005  # minimal intensity change per mm (normalised) to move a vertex
+    paper_profile_length_rbar: float = 0.5  # the paper's refinement (step 7) keeps its own, shorter profiles
+    paper_edge_threshold: float = 0.02  # and its own threshold (per mm), as tuned for the paper's stage
     profile_refine: bool = True  # beyond: place every boundary point by its own profile (see place_boundary)
     dense_spacing_mm: float = 2.0  # spacing of the boundary points placed by their profiles
     rise_fraction: float = 0.1  # a "first rise" is this share of the lung-to-outside contrast
@@ -523,8 +525,11 @@ def segment_lung_fields(radiograph: Radiograph, params: LungFieldParameters | No
     paper_contours = {side: trace_contour(initial == value, vertex_px) for side, value in (("left", LEFT),
                                                                                           ("right", RIGHT))}
     stages["paper_discretized"] = _polygons(paper_contours, image.shape) > 0
-    refined_contours = {side: refine_vertices(image, v, lower_inner_vertices(v, side, image.shape[1]), length_px,
-                                              sigma_px, min_rise) for side, v in paper_contours.items()}
+    paper_length_px = params.paper_profile_length_rbar * rbar_px
+    paper_min_rise = params.paper_edge_threshold * spacing
+    refined_contours = {side: refine_vertices(image, v, lower_inner_vertices(v, side, image.shape[1]),
+                                              paper_length_px, sigma_px, paper_min_rise)
+                        for side, v in paper_contours.items()}
     stages["paper_refined"] = _polygons(refined_contours, image.shape) > 0
     labels = initial
     if params.edge_snap:
