@@ -1,6 +1,7 @@
 """Lung-field segmentation (method.md section 3) on synthetic PA radiographs with known lungs."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -159,3 +160,48 @@ def test_fine_images_are_segmented_at_the_working_spacing_and_mapped_back():
     rows = np.clip(np.round(vertices[:, 0]).astype(int), 0, radiograph.shape[0] - 1)
     cols = np.clip(np.round(vertices[:, 1]).astype(int), 0, radiograph.shape[1] - 1)
     assert np.median(to_boundary[rows, cols]) <= 2.0  # the contour runs along the left lung's border
+
+
+def test_an_image_without_spacing_is_scaled_from_its_height(tmp_path):
+    from PIL import Image
+
+    from XrayRibLungReconLib.radiograph import load_radiograph
+
+    radiograph, left, right = synthetic_pa(0.4)  # 900 x 825 px, stored as a PNG without spacing
+    pixels = radiograph.pixels
+    Image.fromarray(np.uint8(255 * (pixels - pixels.min()) / (pixels.max() - pixels.min()))).save(tmp_path / "pa.png")
+    png = load_radiograph(tmp_path / "pa.png", PA)
+    assert png.spacing_mm == (1.0, 1.0) and any("no pixel spacing" in w for w in png.warnings)
+    result = lf.segment_lung_fields(png)
+    assert result.labels.shape == png.shape
+    assert scores.dice(result.mask, left | right) > 0.93
+    assert "image height" in result.rbar_source
+    assert result.rbar_px == pytest.approx(png.shape[0] / lf.RIB_SPACINGS_PER_IMAGE_HEIGHT, rel=0.02)
+
+
+SAMPLE = Path(__file__).resolve().parents[1] / "Resources" / "SampleData"
+
+
+@pytest.mark.parametrize("variant", ["plain", "dark border", "text label", "contrast curve"])
+def test_sample_pa_as_a_real_export(tmp_path, variant):
+    """The sample PA exported like a public-dataset image: 8-bit JPEG, no spacing, and a dark
+    border, a burned-in text label or another contrast curve."""
+    from PIL import Image, ImageDraw
+
+    from XrayRibLungReconLib.radiograph import load_radiograph
+
+    pa = load_radiograph(SAMPLE / "XrayRibLungRecon-PA.nrrd", PA)
+    truth = load_mask_png(SAMPLE / "truth" / "lung_mask_pa.png", pa.shape)
+    pixels = (pa.pixels - pa.pixels.min()) / (pa.pixels.max() - pa.pixels.min())
+    if variant == "contrast curve":
+        pixels = pixels ** 0.6
+    image = np.uint8(255 * pixels)
+    if variant == "dark border":
+        image[:15], image[-15:], image[:, :15], image[:, -15:] = 0, 0, 0, 0
+    exported = Image.fromarray(image)
+    if variant == "text label":
+        ImageDraw.Draw(exported).rectangle([20, 20, 140, 45], fill=255)
+    exported.save(tmp_path / "pa.jpg", quality=70)
+    result = lf.segment_lung_fields(load_radiograph(tmp_path / "pa.jpg", PA))
+    assert scores.pixel_accuracy(result.mask, truth) > 0.96
+    assert scores.dice(result.mask, truth) > 0.89

@@ -499,6 +499,8 @@ def segment_lung_fields(radiograph: Radiograph, params: LungFieldParameters | No
     report = progress or (lambda fraction, message: None)
     if radiograph.view != PA:
         raise InputImageError(f"lung fields are segmented on the PA image, got a {radiograph.view} image")
+    if _spacing_guessed(radiograph) and params.rbar_mm is None:
+        return _with_spacing_from_height(radiograph, params, progress)
     spacing = float(np.mean(radiograph.spacing_mm))
     if params.working_spacing_mm and spacing < 0.95 * params.working_spacing_mm:
         return _at_working_spacing(radiograph, params, progress)
@@ -559,6 +561,26 @@ def segment_lung_fields(radiograph: Radiograph, params: LungFieldParameters | No
     report(1.0, "lung fields done")
     return LungFieldResult(final, contours, stages, rbar_px, rbar_source,
                            {"mean": threshold, "lowered": lowered}, seeds, list(radiograph.warnings))
+
+
+def _spacing_guessed(radiograph: Radiograph) -> bool:
+    return any("no pixel spacing" in warning for warning in radiograph.warnings)
+
+
+def _with_spacing_from_height(radiograph: Radiograph, params: LungFieldParameters, progress) -> LungFieldResult:
+    """An image without pixel spacing (PNG/JPEG): take the spacing that makes it
+    ``RIB_SPACINGS_PER_IMAGE_HEIGHT`` typical rib spacings high, so that every length in mm
+    means what it says, then map the result back to the image's pixels."""
+    from dataclasses import replace
+
+    estimated = RIB_SPACINGS_PER_IMAGE_HEIGHT * TYPICAL_RIB_SPACING_MM / radiograph.shape[0]
+    warnings = [w for w in radiograph.warnings if "no pixel spacing" not in w]
+    scaled = replace(radiograph, spacing_mm=(estimated, estimated), warnings=warnings)
+    result = segment_lung_fields(scaled, params, progress)
+    result.rbar_source = (f"estimated from the image height (no pixel spacing, taken as {estimated:.2f} mm): "
+                          f"{result.rbar_px:.1f} px")
+    result.warnings = list(radiograph.warnings)
+    return result
 
 
 def _at_working_spacing(radiograph: Radiograph, params: LungFieldParameters, progress) -> LungFieldResult:
