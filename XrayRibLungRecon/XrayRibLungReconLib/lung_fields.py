@@ -56,6 +56,7 @@ class LungFieldParameters:
     profile_refine: bool = True  # beyond: place every boundary point by its own profile (see place_boundary)
     dense_spacing_mm: float = 2.0  # spacing of the boundary points placed by their profiles
     rise_fraction: float = 0.1  # a "first rise" is this share of the lung-to-outside contrast
+    ramp_correction: float = 0.5  # share of the blur shift taken off at chest wall and apex (1: sharp steps stay)
     max_area_fraction: float = 0.7  # a "lung field" larger than this share of the image is refused
     working_spacing_mm: float | None = 1.0  # finer images are segmented at this spacing, then mapped back
 
@@ -393,7 +394,7 @@ def boundary_classes(normals: np.ndarray, side: str) -> np.ndarray:
 
 
 def place_boundary(profile: np.ndarray, offsets: np.ndarray, kind: str, rise_fraction: float, min_rise: float,
-                   blur_px: float = 0.0):
+                   blur_px: float = 0.0, ramp_correction: float = 1.0):
     """Where the lung ends on one outward intensity profile (dark lung inside, bright outside).
 
     - chest wall and apex ('lateral', 'up'): the lung thins out to nothing, so it ends
@@ -404,12 +405,14 @@ def place_boundary(profile: np.ndarray, offsets: np.ndarray, kind: str, rise_fra
     ``blur_px`` is the Gaussian sigma the profile was smoothed with: on a blurred sharp
     step the rise falls to 25 % of its peak 1.67 sigma past the edge and the intensity
     passes ``rise_fraction`` (10 %) of the step 1.28 sigma before it; both are taken off
-    so that a sharp edge stays where it is. Returns the offset (pixels along the normal)
-    or ``None`` when there is no edge.
+    so that a sharp edge stays where it is. At the chest wall and apex only
+    ``ramp_correction`` of the ramp-end shift is taken off: there the lung edge is a real
+    ramp, not a blurred step. Returns the offset (pixels along the normal) or ``None``
+    when there is no edge.
     """
     from scipy.special import erfinv
 
-    ramp_end = 1.665 * blur_px
+    ramp_end = 1.665 * blur_px * ramp_correction
     first_rise = -np.sqrt(2.0) * erfinv(2.0 * rise_fraction - 1.0) * blur_px
     rise = np.gradient(profile, offsets)  # per pixel
     steepest = int(np.argmax(rise))
@@ -430,7 +433,8 @@ def place_boundary(profile: np.ndarray, offsets: np.ndarray, kind: str, rise_fra
 
 
 def refine_by_profiles(image: np.ndarray, region: np.ndarray, side: str, spacing_px: float, length_px: float,
-                       sigma_px: float, rise_fraction: float, min_rise: float, presmooth_px: float = 0.0) -> np.ndarray:
+                       sigma_px: float, rise_fraction: float, min_rise: float, presmooth_px: float = 0.0,
+                       ramp_correction: float = 1.0) -> np.ndarray:
     """Place every boundary point of ``region`` by its profile (``place_boundary``); the
     moves are median-filtered along the contour so a stray edge cannot pull one point away."""
     from skimage import measure
@@ -449,7 +453,7 @@ def refine_by_profiles(image: np.ndarray, region: np.ndarray, side: str, spacing
     blur_px = float(np.hypot(sigma_px, presmooth_px))  # the image was smoothed before, too
     moves = np.zeros(len(vertices))
     for index, (profile, kind) in enumerate(zip(profiles, kinds)):
-        found = place_boundary(profile, offsets, kind, rise_fraction, min_rise, blur_px)
+        found = place_boundary(profile, offsets, kind, rise_fraction, min_rise, blur_px, ramp_correction)
         moves[index] = 0.0 if found is None else found
     moves = ndimage.median_filter(moves, size=5, mode="wrap")
     return polygon_mask(vertices + moves[:, None] * normals, image.shape)
@@ -548,7 +552,8 @@ def segment_lung_fields(radiograph: Radiograph, params: LungFieldParameters | No
         final = np.zeros(image.shape, np.uint8)
         for side, value in (("left", LEFT), ("right", RIGHT)):
             region = refine_by_profiles(image, labels == value, side, params.dense_spacing_mm / spacing, length_px,
-                                        sigma_px, params.rise_fraction, min_rise, params.presmooth_mm / spacing)
+                                        sigma_px, params.rise_fraction, min_rise, params.presmooth_mm / spacing,
+                                        params.ramp_correction)
             final[region & (final == 0)] = value
             contours[side] = trace_contour(final == value, vertex_px)
         stages["refined"] = final > 0
