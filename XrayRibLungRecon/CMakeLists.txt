@@ -5,22 +5,22 @@ set(MODULE_NAME XrayRibLungRecon)
 # Every file of the Lib package must be listed, or it is left out of the extension package.
 set(MODULE_PYTHON_SCRIPTS
   ${MODULE_NAME}.py
-  ${MODULE_NAME}Lib/__init__.py
-  ${MODULE_NAME}Lib/errors.py
-  ${MODULE_NAME}Lib/geometry.py
-  ${MODULE_NAME}Lib/radiograph.py
-  ${MODULE_NAME}Lib/scores.py
-  ${MODULE_NAME}Lib/reference_ct.py
-  ${MODULE_NAME}Lib/simulation.py
-  ${MODULE_NAME}Lib/frame_volume.py
-  ${MODULE_NAME}Lib/points.py
-  ${MODULE_NAME}Lib/lung_fields.py
-  ${MODULE_NAME}Lib/lateral_borders.py
-  ${MODULE_NAME}Lib/ribs.py
-  ${MODULE_NAME}Lib/cli.py
-  ${MODULE_NAME}Lib/mrml.py
-  ${MODULE_NAME}Lib/logic.py
-  ${MODULE_NAME}Lib/compat.py
+  XrayRibLungReconLib/__init__.py
+  XrayRibLungReconLib/errors.py
+  XrayRibLungReconLib/geometry.py
+  XrayRibLungReconLib/radiograph.py
+  XrayRibLungReconLib/scores.py
+  XrayRibLungReconLib/reference_ct.py
+  XrayRibLungReconLib/simulation.py
+  XrayRibLungReconLib/frame_volume.py
+  XrayRibLungReconLib/points.py
+  XrayRibLungReconLib/lung_fields.py
+  XrayRibLungReconLib/lateral_borders.py
+  XrayRibLungReconLib/ribs.py
+  XrayRibLungReconLib/cli.py
+  XrayRibLungReconLib/mrml.py
+  XrayRibLungReconLib/logic.py
+  XrayRibLungReconLib/compat.py
   )
 
 set(MODULE_PYTHON_RESOURCES
