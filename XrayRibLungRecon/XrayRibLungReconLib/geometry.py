@@ -61,6 +61,15 @@ def resample_image(pixels: np.ndarray, spacing_mm, new_spacing_mm, order: int = 
     return ndimage.map_coordinates(image, grid, order=order, mode="nearest").astype(np.float32)
 
 
+def common_spacing(pa_spacing_mm, lateral_spacing_mm, override_mm=None) -> float:
+    """The spacing (mm) both views are resampled to: ``override_mm`` when given, otherwise
+    the coarser of the two images' finest spacings (neither image is upsampled beyond its detail)."""
+    if override_mm is not None:
+        return check_spacing(override_mm, "common spacing")[0]
+    return max(min(check_spacing(pa_spacing_mm, "PA pixel spacing")),
+               min(check_spacing(lateral_spacing_mm, "lateral pixel spacing")))
+
+
 def resample_mask(mask: np.ndarray, spacing_mm, new_spacing_mm) -> np.ndarray:
     """Resample a binary mask (area-weighted, then thresholded at one half)."""
     fraction = resample_image(mask.astype(np.float32), spacing_mm, new_spacing_mm, order=1)

@@ -16,7 +16,7 @@ import os
 from . import mrml
 from .compat import ScriptedLoadableModuleLogic
 from .errors import InputImageError, SpacingError
-from .geometry import ImageFrame, check_spacing
+from .geometry import ImageFrame, common_spacing
 from .radiograph import LATERAL, PA, Radiograph, load_radiograph
 
 __all__ = ["XrayRibLungReconLogic", "FRAME_ATTRIBUTE", "VIEW_ATTRIBUTE", "HISTORY_ATTRIBUTE"]
@@ -95,13 +95,10 @@ class XrayRibLungReconLogic(ScriptedLoadableModuleLogic):
         ``commonSpacingMm`` when given (and > 0); otherwise the coarser of the two
         images' finest spacings, so neither image is upsampled beyond its detail.
         """
-        if commonSpacingMm is not None and float(commonSpacingMm) > 0:
-            return check_spacing(commonSpacingMm, "common spacing")[0]
         if commonSpacingMm is not None and float(commonSpacingMm) < 0:
             raise SpacingError(f"common spacing is {float(commonSpacingMm):g} mm (must be positive, or 0 for auto)")
-        paFinest = min(check_spacing(paSpacingMm, "PA pixel spacing"))
-        lateralFinest = min(check_spacing(lateralSpacingMm, "lateral pixel spacing"))
-        return max(paFinest, lateralFinest)
+        override = commonSpacingMm if commonSpacingMm is not None and float(commonSpacingMm) != 0 else None
+        return common_spacing(paSpacingMm, lateralSpacingMm, override)
 
     def loadRadiographPair(
         self,
@@ -177,11 +174,9 @@ class XrayRibLungReconLogic(ScriptedLoadableModuleLogic):
         pa = mrml.radiographFromVolumeNode(paNode, PA)
         lateral = mrml.radiographFromVolumeNode(lateralNode, LATERAL)
         if invert:
-            pa = _inverted(pa)
-            lateral = _inverted(lateral)
+            pa, lateral = pa.inverted(), lateral.inverted()
         if flipLateral:
-            lateral = Radiograph(lateral.pixels[:, ::-1], lateral.spacing_mm, LATERAL, lateral.source,
-                                 lateral.history + ["mirrored left-right on request"], list(lateral.warnings))
+            lateral = lateral.mirrored()
         scene = paNode.GetScene()
         return self._placePair(pa, lateral, scene, paNode.GetName(), lateralNode.GetName(), paNode, lateralNode,
                                commonSpacingMm, lateralOffsetMm)
@@ -191,9 +186,9 @@ class XrayRibLungReconLogic(ScriptedLoadableModuleLogic):
         spacing = self.chooseCommonSpacing(pa.spacing_mm, lateral.spacing_mm, commonSpacingMm)
         self._progress(0.5, f"Resampling both images to {spacing:g} mm")
         # Never overwrite a user's volume with a resampled copy: resampled images go to new nodes.
-        if paNode is not None and not _isAtSpacing(pa, spacing):
+        if paNode is not None and not pa.is_at_spacing(spacing):
             paNode, paName = None, scene.GenerateUniqueName(f"{paName} (image frame)")
-        if lateralNode is not None and not _isAtSpacing(lateral, spacing):
+        if lateralNode is not None and not lateral.is_at_spacing(spacing):
             lateralNode, lateralName = None, scene.GenerateUniqueName(f"{lateralName} (image frame)")
         pa = _atSpacing(pa, spacing)
         lateral = _atSpacing(lateral, spacing)
@@ -306,12 +301,8 @@ def _stem(path) -> str:
     return os.path.splitext(name)[0] or name
 
 
-def _isAtSpacing(image: Radiograph, spacing: float) -> bool:
-    return all(abs(s - spacing) <= 1e-9 * spacing for s in image.spacing_mm)
-
-
 def _atSpacing(image: Radiograph, spacing: float) -> Radiograph:
-    if _isAtSpacing(image, spacing):
+    if image.is_at_spacing(spacing):
         return image
     try:
         return image.resampled(spacing)
@@ -320,9 +311,3 @@ def _atSpacing(image: Radiograph, spacing: float) -> Radiograph:
             f"{image.view} image ({image.shape[1]} x {image.shape[0]} px at {image.spacing_mm[1]:g} x "
             f"{image.spacing_mm[0]:g} mm) resampled to the common spacing of {spacing:g} mm: {exc}"
         ) from exc
-
-
-def _inverted(image: Radiograph) -> Radiograph:
-    pixels = float(image.pixels.max()) + float(image.pixels.min()) - image.pixels
-    return Radiograph(pixels, image.spacing_mm, image.view, image.source,
-                      image.history + ["inverted (lungs were stored bright)"], list(image.warnings))

@@ -90,8 +90,7 @@ def estimate_rbar_px(radiograph: Radiograph, rbar_mm: float | None = None) -> tu
     spacing = float(np.mean(radiograph.spacing_mm))
     if rbar_mm is not None:
         return rbar_mm / spacing, f"given: {rbar_mm:g} mm"
-    spacing_guessed = any("no pixel spacing" in w for w in radiograph.warnings)
-    if spacing_guessed:
+    if _spacing_guessed(radiograph):
         rbar = radiograph.shape[0] / RIB_SPACINGS_PER_IMAGE_HEIGHT
         return rbar, f"estimated from the image height (no pixel spacing): {rbar:.1f} px"
     return TYPICAL_RIB_SPACING_MM / spacing, f"estimated: typical adult rib spacing {TYPICAL_RIB_SPACING_MM:g} mm"
@@ -319,7 +318,7 @@ def polygon_mask(vertices: np.ndarray, shape) -> np.ndarray:
     return mask
 
 
-def lower_inner_vertices(vertices: np.ndarray, side: str, image_width: int) -> np.ndarray:
+def lower_inner_vertices(vertices: np.ndarray, side: str) -> np.ndarray:
     """Indices of the vertices on the lower inner boundary (diaphragm and heart border):
     below the region's mid-height and on its medial half or its bottom."""
     rows, cols = vertices[:, 0], vertices[:, 1]
@@ -533,7 +532,7 @@ def segment_lung_fields(radiograph: Radiograph, params: LungFieldParameters | No
     stages["paper_discretized"] = _polygons(paper_contours, image.shape) > 0
     paper_length_px = params.paper_profile_length_rbar * rbar_px
     paper_min_rise = params.paper_edge_threshold * spacing
-    refined_contours = {side: refine_vertices(image, v, lower_inner_vertices(v, side, image.shape[1]),
+    refined_contours = {side: refine_vertices(image, v, lower_inner_vertices(v, side),
                                               paper_length_px, sigma_px, paper_min_rise)
                         for side, v in paper_contours.items()}
     stages["paper_refined"] = _polygons(refined_contours, image.shape) > 0
@@ -558,7 +557,7 @@ def segment_lung_fields(radiograph: Radiograph, params: LungFieldParameters | No
             contours[side] = trace_contour(final == value, vertex_px)
         stages["refined"] = final > 0
     elif params.refine:
-        contours = {side: refine_vertices(image, v, lower_inner_vertices(v, side, image.shape[1]), length_px,
+        contours = {side: refine_vertices(image, v, lower_inner_vertices(v, side), length_px,
                                           sigma_px, min_rise) for side, v in contours.items()}
         final = _polygons(contours, image.shape)
         stages["refined"] = final > 0

@@ -170,10 +170,7 @@ def volumeNodeToArray(node):
     components = scalars.GetNumberOfComponents()
     shape = (dims[2], dims[1], dims[0]) + ((components,) if components > 1 else ())
     array = numpy_support.vtk_to_numpy(scalars).reshape(shape).copy()
-    import vtk
-
-    matrix = vtk.vtkMatrix4x4()
-    node.GetIJKToRASMatrix(matrix)
+    matrix = vtkMatrixOf(node)
     return array, _numpyMatrix(matrix)
 
 

@@ -71,9 +71,24 @@ class Radiograph:
         """Physical (height, width) in mm."""
         return (self.shape[0] * self.spacing_mm[0], self.shape[1] * self.spacing_mm[1])
 
+    def is_at_spacing(self, spacing_mm: float) -> bool:
+        """Whether both pixel spacings already equal ``spacing_mm``."""
+        return all(abs(s - spacing_mm) <= 1e-9 * spacing_mm for s in self.spacing_mm)
+
+    def inverted(self) -> Radiograph:
+        """A copy with the intensities reversed (for images stored with the lungs bright)."""
+        pixels = float(self.pixels.max()) + float(self.pixels.min()) - self.pixels
+        return replace(self, pixels=pixels, history=self.history + ["inverted (lungs were stored bright)"],
+                       warnings=list(self.warnings))
+
+    def mirrored(self) -> Radiograph:
+        """A copy mirrored left-right (e.g. a lateral with the sternum on the right)."""
+        return replace(self, pixels=self.pixels[:, ::-1], history=self.history + ["mirrored left-right on request"],
+                       warnings=list(self.warnings))
+
     def resampled(self, spacing_mm: float) -> Radiograph:
         """A copy resampled to an isotropic ``spacing_mm`` (top-left edge kept)."""
-        if all(abs(s - spacing_mm) <= 1e-9 * spacing_mm for s in self.spacing_mm):
+        if self.is_at_spacing(spacing_mm):
             return replace(self, pixels=self.pixels.copy(), history=list(self.history), warnings=list(self.warnings))
         pixels = resample_image(self.pixels, self.spacing_mm, (spacing_mm, spacing_mm))
         history = self.history + [f"resampled from {self.spacing_mm} to {spacing_mm:g} mm"]
@@ -137,16 +152,14 @@ def load_radiograph(path, view: str, spacing_mm=None, invert: bool = False, flip
     if file_spacing is not None and any(step.startswith("transposed") for step in flips):
         file_spacing = tuple(file_spacing)[::-1]
     spacing = _choose_spacing(spacing_mm, file_spacing, view, path, warnings)
-    if invert:
-        pixels = float(pixels.max()) + float(pixels.min()) - pixels
-        history.append("inverted (lungs were stored bright)")
-    if flip_columns:
-        pixels = pixels[:, ::-1]
-        history.append("mirrored left-right on request")
     radiograph = Radiograph(np.ascontiguousarray(pixels, dtype=np.float32), spacing, view, path, history, warnings)
+    if invert:
+        radiograph = radiograph.inverted()
+    if flip_columns:
+        radiograph = radiograph.mirrored()
     if not invert and not flip_columns:
-        warnings.extend(appearance_warnings(radiograph))
-    for message in warnings:
+        radiograph.warnings.extend(appearance_warnings(radiograph))
+    for message in radiograph.warnings:
         logger.warning(message)
     return radiograph
 
