@@ -342,11 +342,6 @@ def apply_patient_orientation(pixels, orientation, view, path=""):
     return pixels, history
 
 
-def radiograph_from_array(pixels, spacing_mm, view, source="array") -> Radiograph:
-    """Wrap an array already in the project's convention (e.g. from a Slicer volume)."""
-    return Radiograph(np.asarray(pixels, dtype=np.float32), spacing_mm, view, source)
-
-
 def save_radiograph(path, radiograph: Radiograph) -> None:
     """Write a radiograph: 16-bit PNG (no spacing in the file) or NRRD/MHA/NIfTI (with spacing)."""
     path = os.fspath(path)
