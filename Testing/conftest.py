@@ -2,7 +2,7 @@
 
 ``mrml_scene``: a fresh MRML scene with the module logics (volumes, colours,
 models, markups, segmentations, volume rendering), installed as
-``slicer.mrmlScene`` for the duration of one test (see ``mrml_harness.py``).
+``slicer.mrmlScene`` for the duration of one test (see ``XrayRibLungReconLib/headless.py``).
 Tests that use it are skipped, with the reason, when the ``slicer-core`` wheel
 cannot be imported.
 """
@@ -28,7 +28,7 @@ def mrml_scene(tmp_path):
         import slicer  # noqa: F401  (slicer-core wheel)
     except ImportError as exc:
         pytest.skip(f"slicer-core is not importable ({exc}); install it with: pip install -e '.[test]'")
-    from mrml_harness import HeadlessScene
+    from XrayRibLungReconLib.headless import HeadlessScene
 
     harness = HeadlessScene(cache_dir=tmp_path / "slicer-cache").install()
     try:

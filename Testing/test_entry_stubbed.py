@@ -44,6 +44,29 @@ class _ScriptedLoadableModuleTest(unittest.TestCase):
         pass
 
 
+class _QTimer:
+    """Stands in for ``qt.QTimer``: records its settings; ``start`` runs the callback at once."""
+
+    def __init__(self):
+        self.callbacks, self.interval, self.single_shot, self.active = [], 0, False, False
+
+    def setSingleShot(self, value):
+        self.single_shot = value
+
+    def setInterval(self, value):
+        self.interval = value
+
+    def connect(self, signal, callback):
+        self.callbacks.append(callback)
+
+    def start(self):
+        for callback in self.callbacks:
+            callback()
+
+    def stop(self):
+        self.active = False
+
+
 @pytest.fixture
 def entry_module(monkeypatch, mrml_scene):
     stubs = {
@@ -55,6 +78,7 @@ def entry_module(monkeypatch, mrml_scene):
         },
         "slicer.parameterNodeWrapper": {"parameterNodeWrapper": lambda cls: cls, "WithinRange": _WithinRange},
         "slicer.i18n": {"tr": lambda text: text, "translate": lambda context, text: text},
+        "qt": {"QTimer": _QTimer},
     }
     for name, attributes in stubs.items():
         module = types.ModuleType(name)

@@ -346,7 +346,7 @@ def test_parameter_node_is_a_singleton(mrml_scene):
 
 
 def test_mrb_round_trip_keeps_placement(mrml_scene, tmp_path):
-    from mrml_harness import HeadlessScene
+    from XrayRibLungReconLib.headless import HeadlessScene
 
     logic = XrayRibLungReconLogic()
     pa_node = slicer.util.addVolumeFromArray(chest_like(90, 80, 8)[np.newaxis], np.diag([0.5] * 3 + [1.0]),

@@ -21,8 +21,10 @@ MODULE_FILE = ROOT / "XrayRibLungRecon" / "XrayRibLungRecon.py"
 UI_FILE = ROOT / "XrayRibLungRecon" / "Resources" / "UI" / "XrayRibLungRecon.ui"
 PARAMETER_NODE_CLASS = "XrayRibLungReconParameterNode"
 
-# Parameter-node fields that are deliberately not shown in the GUI (none yet).
-UNBOUND_FIELDS: set[str] = set()
+# Parameter-node fields that are deliberately not shown in the GUI: nodes the stages make and
+# reuse (the borders are shown as curves in the views, the interior points and the unclipped volume
+# are intermediate results).
+UNBOUND_FIELDS: set[str] = {"rearBorder", "frontBorder", "ribInterior", "volume"}
 
 # Widget classes Slicer's parameterNodeWrapper connects, per field type (guiConnectors.py).
 CONNECTABLE = {
@@ -123,7 +125,8 @@ def test_bound_widget_classes_suit_the_field_types(module_ast, ui_root):
         if kind == "node":
             node_types = [s.text for prop in widget.findall("property") if prop.get("name") == "nodeTypes"
                           for s in prop.iter("string")]
-            assert node_types == ["vtkMRMLScalarVolumeNode"], f"{name} nodeTypes {node_types}"
+            expected = ast.unparse(fields[parameter]).replace("typing.", "").removeprefix("Optional[").rstrip("]")
+            assert node_types == [expected], f"{name} nodeTypes {node_types}, the parameter {parameter} is a {expected}"
 
 
 def test_expected_widgets_exist(ui_root):
@@ -205,5 +208,11 @@ def test_module_file_structure(module_ast):
     assert "ensurePythonPackages" not in module_level_calls
     setup = next(n for n in classes["XrayRibLungReconWidget"].body if getattr(n, "name", "") == "setup")
     assert "ensurePythonPackages" not in ast.unparse(setup)
-    apply = next(n for n in classes["XrayRibLungReconWidget"].body if getattr(n, "name", "") == "onApplyButton")
-    assert "ensurePythonPackages" in ast.unparse(apply) and "tryWithErrorDisplay" in ast.unparse(apply)
+    # Every stage button runs through _runStage, which installs on first use and shows errors.
+    run_stage = next(n for n in classes["XrayRibLungReconWidget"].body if getattr(n, "name", "") == "_runStage")
+    assert "ensurePythonPackages" in ast.unparse(run_stage) and "tryWithErrorDisplay" in ast.unparse(run_stage)
+    buttons = [n for n in classes["XrayRibLungReconWidget"].body
+               if isinstance(n, ast.FunctionDef) and n.name.startswith("on") and n.name.endswith("Button")]
+    assert len(buttons) >= 10, [n.name for n in buttons]
+    for method in buttons:
+        assert "self._runStage(" in ast.unparse(method), f"{method.name} does not run through _runStage"

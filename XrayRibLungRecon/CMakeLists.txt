@@ -21,6 +21,17 @@ set(MODULE_PYTHON_SCRIPTS
   XrayRibLungReconLib/mrml.py
   XrayRibLungReconLib/logic.py
   XrayRibLungReconLib/compat.py
+  XrayRibLungReconLib/headless.py
+  XrayRibLungReconLib/rib_segmentation.py
+  XrayRibLungReconLib/lateral_border_points.py
+  XrayRibLungReconLib/rib_cage.py
+  XrayRibLungReconLib/lungs3d.py
+  XrayRibLungReconLib/volume_recon.py
+  XrayRibLungReconLib/pipeline.py
+  XrayRibLungReconLib/metrics.py
+  XrayRibLungReconLib/render.py
+  XrayRibLungReconLib/report.py
+  XrayRibLungReconLib/scene.py
   )
 
 set(MODULE_PYTHON_RESOURCES

@@ -14,9 +14,17 @@ import sys
 from typing import Annotated, Optional
 
 import numpy as np
+import qt
 import slicer
 import vtk
-from slicer import vtkMRMLScalarVolumeNode
+from slicer import (
+    vtkMRMLMarkupsCurveNode,
+    vtkMRMLMarkupsFiducialNode,
+    vtkMRMLModelNode,
+    vtkMRMLScalarVolumeNode,
+    vtkMRMLSegmentationNode,
+    vtkMRMLTableNode,
+)
 from slicer.i18n import tr as _
 from slicer.i18n import translate
 from slicer.parameterNodeWrapper import WithinRange, parameterNodeWrapper
@@ -33,6 +41,15 @@ MODULE_NAME = "XrayRibLungRecon"
 LIB_PACKAGE = "XrayRibLungReconLib"
 HOMEPAGE = "https://github.com/xrayriblungrecon/SlicerXrayRibLungRecon"
 SAMPLE_FILES = {"PA": "XrayRibLungRecon-PA.nrrd", "lateral": "XrayRibLungRecon-Lateral.nrrd"}
+DEFAULT_REDUCTION = 0.5  # lung polygon reduction fraction; replaced by the lung stage's learned default
+BORDER_UPDATE_DELAY_MS = 150  # the B-spline borders follow moving points after this pause
+REFINE_DELAY_MS = 100  # the lungs follow the reduction slider after this pause
+CONTRAST_DELAY_MS = 40  # the local contrast aid follows the cursor after this pause
+POINT_EVENTS = (
+    slicer.vtkMRMLMarkupsNode.PointPositionDefinedEvent,
+    slicer.vtkMRMLMarkupsNode.PointModifiedEvent,
+    slicer.vtkMRMLMarkupsNode.PointRemovedEvent,
+)
 
 #
 # XrayRibLungRecon
@@ -201,13 +218,20 @@ def ensurePythonPackages(requirementsPath):
 
 @parameterNodeWrapper
 class XrayRibLungReconParameterNode:
-    """The module's settings, saved with the scene.
+    """The module's settings and the nodes of every stage, saved with the scene.
 
-    paVolume - the posterior-anterior radiograph (single-slice scalar volume).
-    lateralVolume - the lateral radiograph (single-slice scalar volume).
+    paVolume, lateralVolume - the two radiographs (single-slice scalar volumes).
     lateralOffsetMm - vertical offset (mm) of the lateral exposure relative to the PA one.
-    commonSpacingMm - pixel spacing (mm) both images are resampled to; 0 = automatic
-        (the coarser of the two images' finest spacing).
+    commonSpacingMm - pixel spacing (mm) both images are resampled to; 0 = automatic.
+    lungSegmentation - lung fields (segments lung_left, lung_right) on the PA image.
+    ribSeeds - one point per rib on the PA image (L<n> / R<n>); ribSegmentation - one segment per rib.
+    ribTable - rib measurements (Sr, R in mm).
+    lateralPoints - rear (P<n>) and front (A<n>) border points on the lateral image;
+    rearBorder, frontBorder - the B-spline borders through them.
+    localContrast, contrastWindowMm - the contrast aid around the cursor on the lateral image.
+    ribModel, ribInterior - the 3D rib cage and its interior points (input of the lung stage).
+    leftLungModel, rightLungModel - the 3D lungs; reduction - their polygon reduction fraction.
+    voxelMm, volume, clippedVolume - the two-view volume and its copy clipped to the lungs.
     keepIntermediateResults - add the outputs of intermediate stages to the scene.
     """
 
@@ -217,6 +241,23 @@ class XrayRibLungReconParameterNode:
     lateralVolume: Optional[vtkMRMLScalarVolumeNode]  # noqa: UP007, UP045
     lateralOffsetMm: Annotated[float, WithinRange(-200.0, 200.0)] = 0.0
     commonSpacingMm: Annotated[float, WithinRange(0.0, 10.0)] = 0.0
+    lungSegmentation: Optional[vtkMRMLSegmentationNode]  # noqa: UP007, UP045
+    ribSeeds: Optional[vtkMRMLMarkupsFiducialNode]  # noqa: UP007, UP045
+    ribSegmentation: Optional[vtkMRMLSegmentationNode]  # noqa: UP007, UP045
+    ribTable: Optional[vtkMRMLTableNode]  # noqa: UP007, UP045
+    lateralPoints: Optional[vtkMRMLMarkupsFiducialNode]  # noqa: UP007, UP045
+    rearBorder: Optional[vtkMRMLMarkupsCurveNode]  # noqa: UP007, UP045
+    frontBorder: Optional[vtkMRMLMarkupsCurveNode]  # noqa: UP007, UP045
+    localContrast: bool = True
+    contrastWindowMm: Annotated[float, WithinRange(5.0, 100.0)] = 30.0
+    ribModel: Optional[vtkMRMLModelNode]  # noqa: UP007, UP045
+    ribInterior: Optional[vtkMRMLModelNode]  # noqa: UP007, UP045
+    leftLungModel: Optional[vtkMRMLModelNode]  # noqa: UP007, UP045
+    rightLungModel: Optional[vtkMRMLModelNode]  # noqa: UP007, UP045
+    reduction: Annotated[float, WithinRange(0.0, 0.99)] = DEFAULT_REDUCTION
+    voxelMm: Annotated[float, WithinRange(0.5, 5.0)] = 1.0
+    volume: Optional[vtkMRMLScalarVolumeNode]  # noqa: UP007, UP045
+    clippedVolume: Optional[vtkMRMLScalarVolumeNode]  # noqa: UP007, UP045
     keepIntermediateResults: bool = False
 
 
@@ -237,6 +278,10 @@ class XrayRibLungReconWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
         self.logic = None
         self._parameterNode = None
         self._parameterNodeGuiTag = None
+        self._observedPointsNode = None
+        self._lastReduction = None
+        self._contrastNode = None
+        self._contrastCentre = None
 
     def setup(self) -> None:
         """Called when the user opens the module the first time and the widget is initialized."""
@@ -257,14 +302,35 @@ class XrayRibLungReconWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
         self.logic.progressCallback = self.onLogicProgress
         self.logic.logCallback = self.onLogicLog
 
-        # Connections
-
         # These connections ensure that we update parameter node when scene is closed
         self.addObserver(slicer.mrmlScene, slicer.mrmlScene.StartCloseEvent, self.onSceneStartClose)
         self.addObserver(slicer.mrmlScene, slicer.mrmlScene.EndCloseEvent, self.onSceneEndClose)
 
-        # Buttons
+        # One button per stage
         self.ui.applyButton.connect("clicked(bool)", self.onApplyButton)
+        self.ui.segmentLungsButton.connect("clicked(bool)", self.onSegmentLungsButton)
+        self.ui.proposeSeedsButton.connect("clicked(bool)", self.onProposeSeedsButton)
+        self.ui.segmentRibsButton.connect("clicked(bool)", self.onSegmentRibsButton)
+        self.ui.measureRibsButton.connect("clicked(bool)", self.onMeasureRibsButton)
+        self.ui.proposePointsButton.connect("clicked(bool)", self.onProposePointsButton)
+        self.ui.fitBordersButton.connect("clicked(bool)", self.onFitBordersButton)
+        self.ui.reconstructRibsButton.connect("clicked(bool)", self.onReconstructRibsButton)
+        self.ui.reconstructLungsButton.connect("clicked(bool)", self.onReconstructLungsButton)
+        self.ui.reconstructVolumeButton.connect("clicked(bool)", self.onReconstructVolumeButton)
+
+        # Markups point picking: the place widgets follow the selected point lists
+        self.ui.ribSeedsSelector.connect("currentNodeChanged(vtkMRMLNode*)", self.ui.ribSeedsPlaceWidget.setCurrentNode)
+        self.ui.lateralPointsSelector.connect("currentNodeChanged(vtkMRMLNode*)",
+                                              self.ui.lateralPointsPlaceWidget.setCurrentNode)
+
+        # Debounced updates: the B-spline borders while points move, the lungs while the slider moves,
+        # the local contrast aid while the cursor moves.
+        self._bordersTimer = _singleShotTimer(BORDER_UPDATE_DELAY_MS, self.updateBordersFromPoints)
+        self._refineTimer = _singleShotTimer(REFINE_DELAY_MS, self.refineLungsFromSlider)
+        self._contrastTimer = _singleShotTimer(CONTRAST_DELAY_MS, self.updateLocalContrast)
+        crosshair = slicer.mrmlScene.GetFirstNodeByClass("vtkMRMLCrosshairNode")
+        if crosshair is not None:
+            self.addObserver(crosshair, slicer.vtkMRMLCrosshairNode.CursorPositionModifiedEvent, self.onCursorMoved)
 
         self.ui.progressBar.setVisible(False)
         self.ui.statusLabel.text = ""
@@ -274,6 +340,9 @@ class XrayRibLungReconWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
 
     def cleanup(self) -> None:
         """Called when the application closes and the module widget is destroyed."""
+        for timer in (getattr(self, name, None) for name in ("_bordersTimer", "_refineTimer", "_contrastTimer")):
+            if timer is not None:
+                timer.stop()
         self.removeObservers()
 
     def enter(self) -> None:
@@ -287,12 +356,14 @@ class XrayRibLungReconWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
         if self._parameterNode:
             self._parameterNode.disconnectGui(self._parameterNodeGuiTag)
             self._parameterNodeGuiTag = None
-            self.removeObserver(self._parameterNode, vtk.vtkCommand.ModifiedEvent, self._checkCanApply)
+            self.removeObserver(self._parameterNode, vtk.vtkCommand.ModifiedEvent, self._onParameterNodeModified)
+        self._hideLocalContrast()
 
     def onSceneStartClose(self, caller, event) -> None:
         """Called just before the scene is closed."""
         # Parameter node will be reset, do not use it anymore
         self.setParameterNode(None)
+        self._contrastNode = None
 
     def onSceneEndClose(self, caller, event) -> None:
         """Called just after the scene is closed."""
@@ -322,30 +393,55 @@ class XrayRibLungReconWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
         """
         if self._parameterNode:
             self._parameterNode.disconnectGui(self._parameterNodeGuiTag)
-            self.removeObserver(self._parameterNode, vtk.vtkCommand.ModifiedEvent, self._checkCanApply)
+            self.removeObserver(self._parameterNode, vtk.vtkCommand.ModifiedEvent, self._onParameterNodeModified)
         self._parameterNode = inputParameterNode
         if self._parameterNode:
             # Note: in the .ui file, a Qt dynamic property called "SlicerParameterName" is set on each
             # ui element that needs connection.
             self._parameterNodeGuiTag = self._parameterNode.connectGui(self.ui)
-            self.addObserver(self._parameterNode, vtk.vtkCommand.ModifiedEvent, self._checkCanApply)
-            self._checkCanApply()
+            self.addObserver(self._parameterNode, vtk.vtkCommand.ModifiedEvent, self._onParameterNodeModified)
+            self._lastReduction = self._parameterNode.reduction
+            self._onParameterNodeModified()
+
+    def _onParameterNodeModified(self, caller=None, event=None) -> None:
+        self._checkCanApply()
+        self._observePoints(self._parameterNode.lateralPoints if self._parameterNode else None)
+        if self._parameterNode and self._parameterNode.reduction != self._lastReduction:
+            self._lastReduction = self._parameterNode.reduction
+            self._refineTimer.start()  # debounced: only the last slider position is computed
 
     def _checkCanApply(self, caller=None, event=None) -> None:
-        if self._parameterNode is None:
+        """Enable each stage's button when its inputs exist; the tooltip says what is missing."""
+        p = self._parameterNode
+        if p is None:
             ok, message = False, _("No parameter node.")
         else:
-            ok, message = self.logic.validateInputs(self._parameterNode.paVolume, self._parameterNode.lateralVolume)
-        if ok:
-            self.ui.applyButton.toolTip = _(
-                "Resample both radiographs to one spacing and place the PA image in the coronal plane and the "
-                "lateral image in the sagittal plane of the common image frame."
-            )
-            self.ui.applyButton.enabled = True
-        else:
-            self.ui.applyButton.toolTip = message
-            self.ui.applyButton.enabled = False
+            ok, message = self.logic.validateInputs(p.paVolume, p.lateralVolume)
+        self.ui.applyButton.enabled = ok
+        self.ui.applyButton.toolTip = message or _(
+            "Resample both radiographs to one spacing and place the PA image in the coronal plane and the "
+            "lateral image in the sagittal plane of the common image frame.")
+        placed = ok and self.logic.imageFrameFromNode(p.paVolume) is not None
+        needs = {
+            self.ui.segmentLungsButton: (placed, _("Place the pair in the image frame first.")),
+            self.ui.proposeSeedsButton: (placed, _("Place the pair in the image frame first.")),
+            self.ui.segmentRibsButton: (placed and p.ribSeeds is not None, _("Select or place rib seeds.")),
+            self.ui.measureRibsButton: (placed and p.ribSegmentation is not None, _("Segment the ribs first.")),
+            self.ui.proposePointsButton: (placed, _("Place the pair in the image frame first.")),
+            self.ui.fitBordersButton: (placed and p.lateralPoints is not None, _("Select or place border points.")),
+            self.ui.reconstructRibsButton: (placed and p.ribSegmentation is not None and p.lateralPoints is not None,
+                                            _("Segment the ribs and place the lateral border points first.")),
+            self.ui.reconstructLungsButton: (placed and p.lungSegmentation is not None and p.ribInterior is not None,
+                                             _("Segment the lung fields and reconstruct the rib cage first.")),
+            self.ui.reconstructVolumeButton: (placed and p.leftLungModel is not None and p.rightLungModel is not None,
+                                              _("Reconstruct the lungs first.")),
+        }
+        for button, (enabled, reason) in needs.items():
+            button.enabled = bool(enabled)
+            if not enabled:
+                button.toolTip = reason
 
+    # --- progress and messages ---------------------------------------------------------------
     def onLogicProgress(self, fraction: float, message: str) -> None:
         """Show the logic's progress in the progress bar, the status label and the status bar."""
         self.ui.progressBar.setVisible(True)
@@ -359,36 +455,217 @@ class XrayRibLungReconWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
         self.ui.statusLabel.text = message
         slicer.util.showStatusMessage(message, 5000)
 
+    def _runStage(self, button, errorMessage: str, function) -> None:
+        """Run one stage: button disabled while it runs, errors shown, the button state restored."""
+        buttonText = button.text
+        button.enabled = False
+        button.text = _("Working...")
+        try:
+            with slicer.util.tryWithErrorDisplay(errorMessage, waitCursor=True):
+                ensurePythonPackages(self.resourcePath("requirements.txt"))
+                function()
+        finally:
+            button.text = buttonText
+            self.ui.progressBar.setVisible(False)
+            self._checkCanApply()
+
+    # --- stage 0: the image frame ---------------------------------------------------------------
     def onApplyButton(self) -> None:
         """Run processing when user clicks "Place in image frame" button."""
         parameterNode = self._parameterNode
-        buttonText = self.ui.applyButton.text
-        self.ui.applyButton.enabled = False
-        self.ui.applyButton.text = _("Working...")
+
+        def place():
+            commonSpacingMm = parameterNode.commonSpacingMm if parameterNode.commonSpacingMm > 0 else None
+            paNode, lateralNode, frame = self.logic.placeVolumeNodePair(
+                parameterNode.paVolume,
+                parameterNode.lateralVolume,
+                lateralOffsetMm=parameterNode.lateralOffsetMm,
+                commonSpacingMm=commonSpacingMm,
+            )
+            # the next stages work on the placed images (resampled ones are new nodes)
+            parameterNode.paVolume = paNode
+            parameterNode.lateralVolume = lateralNode
+            _showPair(paNode, lateralNode)
+            self.ui.statusLabel.text = _(
+                "Placed in the image frame: {spacing:g} mm spacing, PA {paWidth} x {paHeight} px, "
+                "lateral {lateralWidth} x {lateralHeight} px."
+            ).format(spacing=frame.spacing_mm, paWidth=frame.pa_shape[1], paHeight=frame.pa_shape[0],
+                     lateralWidth=frame.lateral_shape[1], lateralHeight=frame.lateral_shape[0])
+
+        # ensurePythonPackages and tryWithErrorDisplay run inside _runStage
+        self._runStage(self.ui.applyButton, _("Failed to place the radiographs in the image frame."), place)
+
+    # --- stages 1-2: lung fields and ribs on the PA image ---------------------------------------
+    def onSegmentLungsButton(self) -> None:
+        p = self._parameterNode
+
+        def segment():
+            p.lungSegmentation, _result = self.logic.segmentLungFields(p.paVolume, p.lungSegmentation)
+
+        self._runStage(self.ui.segmentLungsButton, _("Failed to segment the lung fields."), segment)
+
+    def onProposeSeedsButton(self) -> None:
+        p = self._parameterNode
+
+        def propose():
+            p.ribSeeds, _seeds = self.logic.proposeRibSeeds(p.paVolume, p.lungSegmentation, p.ribSeeds)
+
+        self._runStage(self.ui.proposeSeedsButton, _("Failed to propose rib seeds."), propose)
+
+    def onSegmentRibsButton(self) -> None:
+        p = self._parameterNode
+
+        def segment():
+            p.ribSegmentation, _masks = self.logic.segmentRibs(p.paVolume, p.ribSeeds, p.lungSegmentation,
+                                                               p.ribSegmentation)
+
+        self._runStage(self.ui.segmentRibsButton, _("Failed to segment the ribs."), segment)
+
+    def onMeasureRibsButton(self) -> None:
+        p = self._parameterNode
+
+        def measure():
+            p.ribTable, result = self.logic.measureRibs(p.ribSegmentation, p.paVolume, p.ribTable)
+            if result.spacings_px:
+                self.ui.statusLabel.text = _("{count} ribs measured, mean rib spacing {rbar:.1f} mm.").format(
+                    count=len(result.ribs), rbar=result.rbar_mm)
+
+        self._runStage(self.ui.measureRibsButton, _("Failed to measure the ribs."), measure)
+
+    # --- stage 3: lateral borders ----------------------------------------------------------------
+    def onProposePointsButton(self) -> None:
+        p = self._parameterNode
+
+        def propose():
+            measurements = None
+            if p.ribSegmentation is not None:
+                measurements = self.logic.measureRibs(p.ribSegmentation, p.paVolume, p.ribTable)[1]
+            p.lateralPoints, _points = self.logic.proposeLateralPoints(p.lateralVolume, measurements, p.lateralPoints)
+            self.updateBordersFromPoints()
+
+        self._runStage(self.ui.proposePointsButton, _("Failed to propose the lateral border points."), propose)
+
+    def onFitBordersButton(self) -> None:
+        self._runStage(self.ui.fitBordersButton, _("Failed to fit the rib cage borders."),
+                       lambda: self.updateBordersFromPoints(raiseErrors=True))
+
+    def _observePoints(self, pointsNode) -> None:
+        """Refit the borders (debounced) whenever a lateral point is added, moved or removed."""
+        if pointsNode is self._observedPointsNode:
+            return
+        if self._observedPointsNode is not None:
+            for event in POINT_EVENTS:
+                self.removeObserver(self._observedPointsNode, event, self.onLateralPointsModified)
+        self._observedPointsNode = pointsNode
+        if pointsNode is not None:
+            for event in POINT_EVENTS:
+                self.addObserver(pointsNode, event, self.onLateralPointsModified)
+        self._updateNextPointLabel()
+
+    def onLateralPointsModified(self, caller, event) -> None:
+        if event == slicer.vtkMRMLMarkupsNode.PointPositionDefinedEvent:
+            _labelNewPoint(caller)
+        self._updateNextPointLabel()
+        self._bordersTimer.start()
+
+    def _updateNextPointLabel(self) -> None:
+        node = self._observedPointsNode
+        labels = [node.GetNthControlPointLabel(i) for i in range(node.GetNumberOfControlPoints())] if node else []
+        self.ui.nextPointLabel.text = _nextBorderLabel(labels)
+
+    def updateBordersFromPoints(self, raiseErrors: bool = False) -> None:
+        """Fit the rear and front B-splines through the current lateral points (quietly while editing)."""
+        p = self._parameterNode
+        if p is None or p.lateralPoints is None or p.lateralVolume is None:
+            return
         try:
-            with slicer.util.tryWithErrorDisplay(_("Failed to place the radiographs in the image frame."),
-                                                 waitCursor=True):
-                ensurePythonPackages(self.resourcePath("requirements.txt"))
-                commonSpacingMm = parameterNode.commonSpacingMm if parameterNode.commonSpacingMm > 0 else None
-                paNode, lateralNode, frame = self.logic.placeVolumeNodePair(
-                    parameterNode.paVolume,
-                    parameterNode.lateralVolume,
-                    lateralOffsetMm=parameterNode.lateralOffsetMm,
-                    commonSpacingMm=commonSpacingMm,
-                )
-                # the next stages work on the placed images (resampled ones are new nodes)
-                parameterNode.paVolume = paNode
-                parameterNode.lateralVolume = lateralNode
-                _showPair(paNode, lateralNode)
-                self.ui.statusLabel.text = _(
-                    "Placed in the image frame: {spacing:g} mm spacing, PA {paWidth} x {paHeight} px, "
-                    "lateral {lateralWidth} x {lateralHeight} px."
-                ).format(spacing=frame.spacing_mm, paWidth=frame.pa_shape[1], paHeight=frame.pa_shape[0],
-                         lateralWidth=frame.lateral_shape[1], lateralHeight=frame.lateral_shape[0])
-        finally:
-            self.ui.applyButton.text = buttonText
-            self.ui.progressBar.setVisible(False)
-            self._checkCanApply()
+            p.rearBorder, p.frontBorder, _curves = self.logic.fitLateralBorders(
+                p.lateralPoints, p.lateralVolume, p.rearBorder, p.frontBorder)
+        except ValueError as exc:  # while editing, too few points is normal: say what is missing
+            if raiseErrors:
+                raise
+            self.ui.statusLabel.text = str(exc)
+
+    # --- the local contrast aid at the cursor --------------------------------------------------
+    def onCursorMoved(self, caller, event) -> None:
+        p = self._parameterNode
+        if p is None or not p.localContrast or p.lateralVolume is None:
+            self._hideLocalContrast()
+            return
+        position = [0.0, 0.0, 0.0]
+        sliceNode = caller.GetCursorPositionRAS(position) and caller.GetCursorPositionXYZ([0.0, 0.0, 0.0])
+        if sliceNode is None or sliceNode.GetName() != "Yellow":
+            return
+        self._contrastCentre = position
+        self._contrastTimer.start()
+
+    def updateLocalContrast(self) -> None:
+        """Show the lateral image with its contrast stretched in a window around the cursor (Yellow view)."""
+        p = self._parameterNode
+        if p is None or p.lateralVolume is None or self._contrastCentre is None:
+            return
+        try:
+            self._contrastNode = self.logic.localContrastOverlay(p.lateralVolume, self._contrastCentre,
+                                                                 p.contrastWindowMm, self._contrastNode)
+        except ValueError as exc:  # not placed yet, or the cursor is off the image
+            self.ui.statusLabel.text = str(exc)
+            return
+        sliceWidget = slicer.app.layoutManager().sliceWidget("Yellow") if slicer.app.layoutManager() else None
+        if sliceWidget is not None:
+            composite = sliceWidget.mrmlSliceCompositeNode()
+            composite.SetForegroundVolumeID(self._contrastNode.GetID())
+            composite.SetForegroundOpacity(1.0)
+
+    def _hideLocalContrast(self) -> None:
+        layoutManager = slicer.app.layoutManager()
+        if self._contrastNode is None or layoutManager is None or layoutManager.sliceWidget("Yellow") is None:
+            return
+        composite = layoutManager.sliceWidget("Yellow").mrmlSliceCompositeNode()
+        if composite.GetForegroundVolumeID() == self._contrastNode.GetID():
+            composite.SetForegroundVolumeID(None)
+
+    # --- stages 4-6: 3D ------------------------------------------------------------------------
+    def onReconstructRibsButton(self) -> None:
+        p = self._parameterNode
+
+        def reconstruct():
+            p.ribModel, p.ribInterior, cage = self.logic.reconstructRibCage(
+                p.ribSegmentation, p.paVolume, p.lateralPoints, p.lateralVolume, p.ribModel, p.ribInterior)
+            if p.keepIntermediateResults:
+                p.ribInterior.GetDisplayNode().SetVisibility(True)
+            self.ui.statusLabel.text = _("{count} ribs reconstructed in 3D.").format(count=len(cage.meshes))
+
+        self._runStage(self.ui.reconstructRibsButton, _("Failed to reconstruct the rib cage."), reconstruct)
+
+    def onReconstructLungsButton(self) -> None:
+        p = self._parameterNode
+
+        def reconstruct():
+            p.leftLungModel, p.rightLungModel, lungs = self.logic.reconstructLungs(
+                p.lungSegmentation, p.paVolume, p.lateralVolume, p.ribInterior, p.lateralPoints,
+                reduction=p.reduction, leftModelNode=p.leftLungModel, rightModelNode=p.rightLungModel)
+            self.ui.statusLabel.text = _("Lungs: left {left:.0f} mL, right {right:.0f} mL.").format(
+                left=lungs.volumes_ml.get("left", float("nan")), right=lungs.volumes_ml.get("right", float("nan")))
+
+        self._runStage(self.ui.reconstructLungsButton, _("Failed to reconstruct the lungs."), reconstruct)
+
+    def refineLungsFromSlider(self) -> None:
+        """The polygon-reduction slider moved: refine the lungs again (only decimation + subdivision)."""
+        if not getattr(self.logic, "lungRefiners", None):
+            return
+        with slicer.util.tryWithErrorDisplay(_("Failed to refine the lungs."), waitCursor=False):
+            self.logic.refineLungs(self._parameterNode.reduction)
+
+    def onReconstructVolumeButton(self) -> None:
+        p = self._parameterNode
+
+        def reconstruct():
+            p.volume, p.clippedVolume = self.logic.reconstructVolume(
+                p.paVolume, p.lateralVolume, [p.leftLungModel, p.rightLungModel], voxelMm=p.voxelMm,
+                volumeNode=p.volume, clippedNode=p.clippedVolume)
+            slicer.util.resetThreeDViews()
+
+        self._runStage(self.ui.reconstructVolumeButton, _("Failed to reconstruct the volume."), reconstruct)
 
     def onReload(self) -> None:
         """Reload the Lib submodules (dependencies first), then the module itself."""
@@ -397,6 +674,35 @@ class XrayRibLungReconWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
         if LIB_PACKAGE in sys.modules:
             importlib.reload(sys.modules[LIB_PACKAGE])
         super().onReload()
+
+
+def _singleShotTimer(delayMs: int, callback):
+    timer = qt.QTimer()
+    timer.setSingleShot(True)
+    timer.setInterval(int(delayMs))
+    timer.connect("timeout()", callback)
+    return timer
+
+
+def _nextBorderLabel(labels) -> str:
+    """The label the next lateral point gets: the first missing P<n> (ribs 1-12), then A."""
+    taken = set(labels)
+    for number in range(1, 13):
+        if f"P{number}" not in taken:
+            return f"P{number}"
+    return "A"
+
+
+def _labelNewPoint(node) -> None:
+    """Give the point just placed the next border label, unless the user already named it."""
+    index = node.GetNumberOfControlPoints() - 1
+    if index < 0:
+        return
+    label = node.GetNthControlPointLabel(index)
+    if label and not label.startswith(node.GetName()):
+        return
+    others = [node.GetNthControlPointLabel(i) for i in range(index)]
+    node.SetNthControlPointLabel(index, _nextBorderLabel(others))
 
 
 def libModulesInReloadOrder():

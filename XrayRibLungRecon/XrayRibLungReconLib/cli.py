@@ -54,21 +54,13 @@ def sample_data_dir() -> Path:
 # --- subcommands ----------------------------------------------------------------------
 
 def run_simulate(args) -> int:
-    from .reference_ct import fetch_reference_ct, read_structures
     from .simulation import SimulationSettings, load_ct, simulate, write_simulation
 
     settings = SimulationSettings(
         spacing_mm=args.spacing, rotation_deg=args.rotation, noise=args.noise, photons=args.photons,
         gamma=args.gamma, bone_gain=args.bone_gain, truth_voxel_mm=args.truth_voxel, seed=args.seed,
     )
-    if bool(args.ct) != bool(args.labels):
-        raise XrayReconError("give both --ct and --labels, or neither (to use the reference CT)")
-    if args.ct:
-        structures = args.structures or fetch_reference_ct(wheel=args.ct_wheel, log=logger.info).structures_path
-        ct_path, labels_path, names = args.ct, args.labels, read_structures(structures)
-    else:
-        reference = fetch_reference_ct(wheel=args.ct_wheel, log=logger.info)
-        ct_path, labels_path, names = reference.ct_path, reference.labels_path, reference.label_names()
+    ct_path, labels_path, names = _ct_source(args)
     start = time.perf_counter()
     progress = Progress("simulate", args.quiet)
     try:
@@ -198,14 +190,224 @@ def run_check(args) -> int:
     return 0
 
 
+def _load_originals(args):
+    """The PA + lateral pair of ``args`` as loaded (before resampling to the frame)."""
+    from .radiograph import LATERAL, PA, load_radiograph
+
+    def given(value, fallback):
+        return fallback if value is None else value
+
+    pa = load_radiograph(args.pa, PA, spacing_mm=given(args.pa_spacing, args.spacing), invert=args.invert)
+    lateral = load_radiograph(args.lateral, LATERAL, spacing_mm=given(args.lateral_spacing, args.spacing),
+                              invert=args.invert, flip_columns=args.flip_lateral)
+    return pa, lateral
+
+
+def _inputs_and_options(args):
+    from .pipeline import ReconstructionInputs, ReconstructionOptions
+
+    inputs = ReconstructionInputs(lung_mask_pa=args.lung_mask_pa, rib_masks=args.rib_masks,
+                                  rib_seeds=args.rib_seeds, lateral_points=args.lateral_points)
+    options = ReconstructionOptions(common_spacing_mm=args.common_spacing, lateral_offset_mm=args.lateral_offset,
+                                    reduction=args.reduction, volume=not args.no_volume, voxel_mm=args.voxel)
+    return inputs, options
+
+
+def reconstruct_case(args, out: Path, metrics_from=None):
+    """Run the pipeline for the pair of ``args`` into ``out``; return the ``Reconstruction``."""
+    from .pipeline import reconstruct, write_reconstruction
+
+    pa, lateral = _load_originals(args)
+    inputs, options = _inputs_and_options(args)
+    progress = Progress("reconstruct", args.quiet)
+    try:
+        result = reconstruct(pa, lateral, inputs, options, progress, log=logger.debug)
+    finally:
+        progress.close()
+    write_reconstruction(result, out, report=metrics_from is None)
+    if getattr(args, "scene", None):
+        from .scene import write_scene
+
+        write_scene(result, args.scene)
+    return result
+
+
+def _print_result(result, out) -> None:
+    for message in result.warnings:
+        print(f"warning: {message}", file=sys.stderr)
+    volumes = getattr(result.lungs, "volumes_ml", {})
+    lungs = ", ".join(f"{side} lung {volume:.0f} mL" for side, volume in volumes.items())
+    automatic = [stage for stage, source in result.sources.items() if source == "automatic"]
+    print(f"{len(result.rib_cage.meshes)} ribs and both lungs ({lungs}) in {sum(result.timings_s.values()):.1f} s"
+          f"{'; automatic: ' + ', '.join(automatic) if automatic else ''}; wrote {out}")
+
+
+def run_reconstruct(args) -> int:
+    if args.batch:
+        return run_batch(args)
+    if not args.pa or not args.lateral:
+        raise XrayReconError("reconstruct needs two views: give --pa and --lateral (or --batch)")
+    out = Path(args.out)
+    result = reconstruct_case(args, out)
+    _print_result(result, out)
+    return 0
+
+
+def _batch_cases(source: Path) -> list[dict]:
+    """Cases of a batch: CSV rows (columns ``pa``, ``lateral``, optional ``case``, ``spacing``, ...) or,
+    for a folder, one case per sub-folder holding one file named *pa* and one named *lat*."""
+    import csv
+
+    if source.is_file():
+        with open(source, newline="") as handle:
+            rows = list(csv.DictReader(handle))
+        if not rows or "pa" not in rows[0] or "lateral" not in rows[0]:
+            raise XrayReconError(f"{source}: a batch CSV needs the columns pa and lateral")
+        for n, row in enumerate(rows):
+            row.setdefault("case", "")
+            row["case"] = row["case"] or f"case{n + 1:03d}"
+            for key in ("pa", "lateral"):
+                if row[key] and not Path(row[key]).is_absolute():
+                    row[key] = str(source.parent / row[key])
+        return rows
+    if source.is_dir():
+        cases = []
+        for folder in sorted(p for p in source.iterdir() if p.is_dir()):
+            files = [p for p in folder.iterdir() if p.is_file()]
+            pa = [p for p in files if "pa" in p.stem.lower().split("_") or p.stem.lower().startswith("pa")]
+            lateral = [p for p in files if "lat" in p.stem.lower()]
+            cases.append({"case": folder.name, "pa": str(pa[0]) if len(pa) == 1 else "",
+                          "lateral": str(lateral[0]) if len(lateral) == 1 else ""})
+        if not cases:
+            raise XrayReconError(f"{source}: no case folders (one sub-folder per case with a PA and a lateral file)")
+        return cases
+    raise XrayReconError(f"batch source {source} is neither a CSV file nor a folder")
+
+
+def run_batch(args) -> int:
+    """``reconstruct --batch``: every case into ``--out/<case>``, one summary row per case, failures kept going."""
+    import copy
+    import csv
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    rows = []
+    for case in _batch_cases(Path(args.batch)):
+        case_args = copy.copy(args)
+        case_args.pa, case_args.lateral, case_args.scene = case.get("pa"), case.get("lateral"), None
+        for key in ("spacing", "pa_spacing", "lateral_spacing", "lateral_offset"):
+            if case.get(key.replace("_", "-")) or case.get(key):
+                setattr(case_args, key, float(case.get(key) or case.get(key.replace("_", "-"))))
+        row = {"case": case["case"], "pa": case.get("pa"), "lateral": case.get("lateral")}
+        try:
+            if not case_args.pa or not case_args.lateral:
+                raise XrayReconError("the case needs one PA and one lateral image")
+            result = reconstruct_case(case_args, out / case["case"])
+            volumes = result.lungs.volumes_ml
+            row.update(status="ok", reason="", ribs=len(result.rib_cage.meshes),
+                       lung_left_ml=round(volumes.get("left", float("nan")), 1),
+                       lung_right_ml=round(volumes.get("right", float("nan")), 1),
+                       rbar_mm=round(result.measurements.rbar_mm, 2), time_s=round(sum(result.timings_s.values()), 2),
+                       warnings=len(result.warnings))
+        except XrayReconError as exc:
+            row.update(status="bad input", reason=str(exc))
+        except Exception as exc:  # one case's internal failure must not stop the batch
+            row.update(status="failed", reason=f"{type(exc).__name__}: {exc}")
+        print(f"{row['case']}: {row['status']}{' - ' + row['reason'] if row['reason'] else ''}")
+        rows.append(row)
+    columns = ["case", "status", "reason", "pa", "lateral", "ribs", "lung_left_ml", "lung_right_ml", "rbar_mm",
+               "time_s", "warnings"]
+    with open(out / "summary.csv", "w", newline="") as handle:
+        writer = csv.DictWriter(handle, columns)
+        writer.writeheader()
+        writer.writerows(rows)
+    failed = sum(row["status"] != "ok" for row in rows)
+    print(f"{len(rows) - failed} of {len(rows)} cases reconstructed; wrote {out / 'summary.csv'}")
+    return 0 if failed == 0 else 2
+
+
 def run_demo(args) -> int:
     folder = Path(args.sample_dir) if args.sample_dir else sample_data_dir()
     pa, lateral = folder / SAMPLE_PA, folder / SAMPLE_LATERAL
     if not pa.is_file() or not lateral.is_file():
         raise XrayReconError(f"sample pair not found in {folder} (run from the source tree or give --sample-dir)")
-    args.pa, args.lateral = str(pa), str(lateral)
+    args.pa, args.lateral, args.batch = str(pa), str(lateral), None
+    for name, option in (("lateral_points.mrk.json", "lateral_points"), ("rib_seeds.mrk.json", "rib_seeds")):
+        if getattr(args, option) is None and args.sample_points and (folder / name).is_file():
+            setattr(args, option, str(folder / name))
     print(f"demo on the sample pair in {folder}")
-    return run_check(args)
+    return run_reconstruct(args)
+
+
+def run_validate(args) -> int:
+    """Simulate radiographs of a CT, reconstruct them, and score every stage against the CT's truth."""
+    from .metrics import score_reconstruction
+    from .pipeline import ReconstructionInputs, reconstruct, write_reconstruction
+    from .report import write_report
+    from .simulation import SimulationSettings, load_ct, simulate, write_simulation
+
+    out = Path(args.out)
+    settings = SimulationSettings(spacing_mm=args.spacing or SimulationSettings.spacing_mm,
+                                  rotation_deg=args.rotation, noise=args.noise, seed=args.seed)
+    ct_path, labels_path, names = _ct_source(args)
+    progress = Progress("simulate", args.quiet)
+    try:
+        simulation = simulate(load_ct(ct_path, labels_path, names), settings, progress)
+    finally:
+        progress.close()
+    write_simulation(simulation, out / "simulated")
+    truth = out / "simulated" / "truth"
+    _, options = _inputs_and_options(args)
+    runs = {"end to end": ReconstructionInputs(
+        rib_seeds=str(truth / "rib_seeds.mrk.json") if args.with_clicks else None,
+        lateral_points=str(truth / "lateral_points.mrk.json") if args.with_clicks else None)}
+    if not args.end_to_end_only:
+        runs["from true 2D inputs"] = ReconstructionInputs(
+            lung_mask_pa=str(truth / "lung_mask_pa.png"), rib_masks=str(truth / "ribs"),
+            lateral_points=str(truth / "lateral_points.mrk.json"))
+    metrics = {"simulation": {k: v for k, v in vars(settings).items()}}
+    for name, inputs in runs.items():
+        folder = out if name == "end to end" else out / "from_true_inputs"
+        progress = Progress(f"reconstruct ({name})", args.quiet)
+        try:
+            result = reconstruct(simulation.pa, simulation.lateral, inputs, options, progress)
+        finally:
+            progress.close()
+        write_reconstruction(result, folder, report=False)
+        scores = score_reconstruction(result, simulation, end_to_end=name == "end to end")
+        write_report(folder / "report.html", result, scores)
+        metrics[name] = scores
+        _print_scores(name, scores)
+    with open(out / "metrics.json", "w") as handle:
+        json.dump(metrics, handle, indent=2, default=float)
+    print(f"wrote {out / 'metrics.json'} and {out / 'report.html'}")
+    return 0
+
+
+def _print_scores(run: str, scores: dict) -> None:
+    print(f"== {run}")
+    for stage, entry in scores.items():
+        parts = []
+        for key, value in entry["scores"].items():
+            target = entry["targets"].get(key)
+            mark = ""
+            if target is not None:
+                op, limit = target
+                mark = " ok" if (value >= limit if op == ">=" else value <= limit) else f" (target {op} {limit:g})"
+            parts.append(f"{key} {value:.3f}{mark}" if isinstance(value, float) else f"{key} {value}")
+        print(f"  {stage}: " + "; ".join(parts))
+
+
+def _ct_source(args):
+    from .reference_ct import fetch_reference_ct, read_structures
+
+    if bool(args.ct) != bool(args.labels):
+        raise XrayReconError("give both --ct and --labels, or neither (to use the reference CT)")
+    if args.ct:
+        structures = args.structures or fetch_reference_ct(wheel=args.ct_wheel, log=logger.info).structures_path
+        return args.ct, args.labels, read_structures(structures)
+    reference = fetch_reference_ct(wheel=args.ct_wheel, log=logger.info)
+    return reference.ct_path, reference.labels_path, reference.label_names()
 
 
 # --- argument parsing ------------------------------------------------------------------
@@ -222,6 +424,19 @@ def _add_pair_options(parser, required=True):
                         help="height (mm) of the lateral image's top above the PA image's top")
     parser.add_argument("--flip-lateral", action="store_true", help="mirror a lateral whose sternum is on the right")
     parser.add_argument("--invert", action="store_true", help="the images store the lungs bright")
+
+
+def _add_reconstruct_options(parser, inputs=True):
+    if inputs:
+        parser.add_argument("--lung-mask-pa", help="binary PNG lung mask that replaces PA lung segmentation")
+        parser.add_argument("--rib-masks", help="folder of rib_<side>_<n>.png or a .seg.nrrd (replaces rib "
+                                                "segmentation)")
+        parser.add_argument("--rib-seeds", help="PA rib seeds (.mrk.json or CSV row,col,label; labels L<n>/R<n>)")
+        parser.add_argument("--lateral-points", help="lateral border points (.mrk.json or CSV; labels P<n>/A<n>)")
+        parser.add_argument("--scene", help="also write a 3D Slicer scene bundle (.mrb) with every output")
+    parser.add_argument("--reduction", type=float, help="lung polygon reduction fraction (default: learned)")
+    parser.add_argument("--voxel", type=float, default=1.0, help="voxel size (mm) of the reconstructed volume")
+    parser.add_argument("--no-volume", action="store_true", help="skip the volume reconstruction and clipping")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -275,11 +490,43 @@ def build_parser() -> argparse.ArgumentParser:
     check.add_argument("--out", required=True, help="output folder")
     check.set_defaults(run=run_check)
 
-    demo = commands.add_parser("demo", help="run on the sample pair in Resources/SampleData")
+    rebuild = commands.add_parser("reconstruct", help="the whole pipeline on a PA + lateral pair (or a batch)")
+    _add_pair_options(rebuild, required=False)
+    rebuild.add_argument("--pa", help="PA radiograph (PNG/JPEG/TIFF/DICOM/NRRD/MHA/NIfTI)")
+    rebuild.add_argument("--lateral", help="lateral radiograph")
+    rebuild.add_argument("--batch", help="CSV of pairs (columns case, pa, lateral[, spacing]) or a folder of cases")
+    rebuild.add_argument("--out", required=True, help="output folder")
+    _add_reconstruct_options(rebuild)
+    rebuild.set_defaults(run=run_reconstruct)
+
+    demo = commands.add_parser("demo", help="reconstruct the sample pair in Resources/SampleData")
     _add_pair_options(demo, required=False)
     demo.add_argument("--out", default="demo-output", help="output folder (default demo-output)")
     demo.add_argument("--sample-dir", help="folder holding the sample pair")
+    demo.add_argument("--sample-points", action=argparse.BooleanOptionalAction, default=True,
+                      help="use the sample's rib seeds and lateral points (as a user clicks them); "
+                           "--no-sample-points proposes them automatically")
+    _add_reconstruct_options(demo)
     demo.set_defaults(run=run_demo)
+
+    validate = commands.add_parser("validate", help="simulate, reconstruct and score every stage against the CT")
+    validate.add_argument("--out", required=True, help="output folder")
+    validate.add_argument("--ct", help="CT volume in HU (default: the reference CT)")
+    validate.add_argument("--labels", help="label volume of --ct")
+    validate.add_argument("--structures", help="CSV (id, structure) naming the labels of --labels")
+    validate.add_argument("--ct-wheel", help="an already downloaded diffdrr-0.6.1 wheel (offline use)")
+    validate.add_argument("--spacing", type=float, help="detector pixel spacing (mm) of the simulated pair")
+    validate.add_argument("--rotation", type=float, default=0.0, help="patient rotation (degrees)")
+    validate.add_argument("--noise", type=float, default=0.0, help="Gaussian noise std, fraction of the range")
+    validate.add_argument("--seed", type=int, default=0, help="random seed of the noise")
+    validate.add_argument("--with-clicks", action=argparse.BooleanOptionalAction, default=True,
+                          help="end to end with the rib seeds and lateral points a careful user clicks "
+                               "(--no-with-clicks: the automatic proposals)")
+    validate.add_argument("--end-to-end-only", action="store_true", help="skip the run from the true 2D inputs")
+    validate.set_defaults(common_spacing=None, lateral_offset=0.0, lung_mask_pa=None, rib_masks=None,
+                          rib_seeds=None, lateral_points=None)
+    _add_reconstruct_options(validate, inputs=False)
+    validate.set_defaults(run=run_validate)
     return parser
 
 

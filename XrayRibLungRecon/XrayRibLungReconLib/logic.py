@@ -1,10 +1,12 @@
 """The module logic: one public method per pipeline stage, no Qt.
 
 Runs inside 3D Slicer (the ``XrayRibLungRecon`` module widget drives it) and in
-plain Python with ``slicer-core`` once ``slicer.mrmlScene`` is set. Stages so
-far: placing a PA + lateral pair in the common image frame (``geometry.md``),
-the PA lung fields, rib measurements from a rib segmentation, and the lateral
-rib-cage borders from markups points.
+plain Python with ``slicer-core`` once ``slicer.mrmlScene`` is set. MRML nodes in,
+MRML nodes out: the pair placed in the image frame (``geometry.md``), lung fields
+and ribs as segmentations (one segment each, editable in the Segment Editor),
+measurements as a table, lateral border points and B-spline borders as markups,
+the rib cage and lungs as models, the two-view volume and its clipped copy as
+scalar volumes. Bad input raises a ``ValueError`` naming the problem.
 """
 
 from __future__ import annotations
@@ -12,6 +14,8 @@ from __future__ import annotations
 import json
 import logging
 import os
+
+import numpy as np
 
 from . import mrml
 from .compat import ScriptedLoadableModuleLogic
@@ -27,6 +31,15 @@ FRAME_ATTRIBUTE = mrml.FRAME_ATTRIBUTE
 VIEW_ATTRIBUTE = mrml.VIEW_ATTRIBUTE
 HISTORY_ATTRIBUTE = "XrayRibLungRecon.History"
 LUNG_COLORS = {"lung_left": (0.35, 0.65, 0.95), "lung_right": (0.95, 0.55, 0.35)}
+RIB_COLOR = (0.93, 0.88, 0.75)
+
+
+def _ribColors(masks: dict) -> dict:
+    """One distinct colour per rib segment (a qualitative palette, repeated)."""
+    palette = [(0.90, 0.38, 0.0), (0.99, 0.72, 0.39), (0.70, 0.67, 0.82), (0.37, 0.24, 0.60), (0.11, 0.62, 0.47),
+               (0.85, 0.37, 0.01), (0.46, 0.44, 0.70), (0.91, 0.16, 0.54), (0.40, 0.65, 0.12), (0.90, 0.67, 0.01),
+               (0.65, 0.46, 0.11), (0.12, 0.47, 0.71)]
+    return {name: palette[index % len(palette)] for index, name in enumerate(sorted(masks))}
 
 
 class XrayRibLungReconLogic(ScriptedLoadableModuleLogic):
@@ -286,6 +299,211 @@ class XrayRibLungReconLogic(ScriptedLoadableModuleLogic):
         rearCurveNode = mrml.curveToMarkupsNode(curves["rear"].ras(frame), scene, "Rear border", rearCurveNode)
         frontCurveNode = mrml.curveToMarkupsNode(curves["front"].ras(frame), scene, "Front border", frontCurveNode)
         return rearCurveNode, frontCurveNode, curves
+
+    # --- stage 2b: rib masks from seeds -------------------------------------------------
+    def proposeRibSeeds(self, paNode, lungSegmentationNode=None, seedsNode=None):
+        """Rib seeds proposed from the PA image (labels ``L<n>``/``R<n>``) as a fiducial node the
+        user corrects before segmenting. Returns ``(seedsNode, seeds)``."""
+        from .rib_segmentation import propose_rib_seeds
+
+        frame = self._frameOf(paNode, PA)
+        pa = mrml.radiographFromVolumeNode(paNode, PA)
+        seeds = propose_rib_seeds(pa.pixels, frame.spacing_mm, self._lungMask(lungSegmentationNode, paNode))
+        seedsNode = mrml.pointsToMarkupsNode(seeds, frame, PA, paNode.GetScene(), "Rib seeds", seedsNode)
+        self._log(f"Proposed {len(seeds)} rib seeds: check and move them onto the ribs")
+        return seedsNode, seeds
+
+    def segmentRibs(self, paNode, seedsNode, lungSegmentationNode=None, segmentationNode=None):
+        """Segment one rib per seed of ``seedsNode`` into ``segmentationNode`` (segments
+        ``rib_left_<n>``/``rib_right_<n>``, created when ``None``). Returns ``(segmentationNode, masks)``."""
+        from .rib_segmentation import segment_ribs
+
+        frame = self._frameOf(paNode, PA)
+        seeds = mrml.markupsNodeToPoints(seedsNode, frame, PA)
+        pa = mrml.radiographFromVolumeNode(paNode, PA)
+        masks = segment_ribs(pa.pixels, frame.spacing_mm, seeds, self._lungMask(lungSegmentationNode, paNode),
+                             progress=self._progress)
+        if segmentationNode is None:
+            segmentationNode = paNode.GetScene().AddNewNodeByClass(
+                "vtkMRMLSegmentationNode", paNode.GetScene().GenerateUniqueName("Ribs"))
+        mrml.masksToSegmentationNode(masks, paNode, segmentationNode=segmentationNode, colors=_ribColors(masks))
+        self._log(f"Segmented {len(masks)} ribs from {len(seeds)} seeds")
+        return segmentationNode, masks
+
+    def proposeLateralPoints(self, lateralNode, ribMeasurements=None, pointsNode=None):
+        """Rear (``P<n>``) and front (``A<n>``) border points proposed from the lateral image as a
+        fiducial node the user corrects. Returns ``(pointsNode, points)``."""
+        from .lateral_border_points import propose_lateral_points
+
+        frame = self._frameOf(lateralNode, LATERAL)
+        lateral = mrml.radiographFromVolumeNode(lateralNode, LATERAL)
+        rows = None
+        if ribMeasurements is not None:
+            rows = {name: rib.outermost_px[0] for name, rib in ribMeasurements.ribs.items()}
+        points = propose_lateral_points(lateral.pixels, frame.spacing_mm, rows)
+        pointsNode = mrml.pointsToMarkupsNode(points, frame, LATERAL, lateralNode.GetScene(), "Lateral points",
+                                              pointsNode)
+        return pointsNode, points
+
+    def localContrastOverlay(self, lateralNode, centreRas, halfWindowMm: float = 30.0, overlayNode=None,
+                             method: str = "equalize"):
+        """The contrast aid at the cursor: a volume on the lateral image's slice that holds the
+        contrast-enhanced window around ``centreRas`` (values in (0, 1]) and 0 elsewhere, to show
+        as the foreground of the lateral slice view. Returns the overlay node."""
+        from .lateral_borders import local_contrast
+
+        frame = self._frameOf(lateralNode, LATERAL)
+        row, col = frame.ras_to_lateral_pixel(np.asarray(centreRas, float))
+        lateral = mrml.radiographFromVolumeNode(lateralNode, LATERAL)
+        patch, (row0, col0) = local_contrast(lateral.pixels, (row, col), round(halfWindowMm / frame.spacing_mm),
+                                             method)
+        overlay = np.zeros(lateral.pixels.shape, np.float32)
+        overlay[row0:row0 + patch.shape[0], col0:col0 + patch.shape[1]] = np.maximum(patch, 1e-3)
+        if overlayNode is None:
+            overlayNode = lateralNode.GetScene().AddNewNodeByClass("vtkMRMLScalarVolumeNode", "Local contrast")
+            overlayNode.SetHideFromEditors(True)
+            overlayNode.SetSaveWithScene(False)
+        overlayNode = mrml.radiographToVolumeNode(overlay, frame.lateral_ijk_to_ras(), lateralNode.GetScene(),
+                                                  "Local contrast", node=overlayNode)
+        display = overlayNode.GetDisplayNode()
+        display.AutoWindowLevelOff()
+        display.SetWindowLevelMinMax(0.0, 1.0)
+        display.SetApplyThreshold(True)
+        display.SetLowerThreshold(1e-4)  # pixels outside the window stay transparent
+        return overlayNode
+
+    # --- stage 4: the 3D rib cage -------------------------------------------------------
+    def reconstructRibCage(self, ribSegmentationNode, paNode, lateralPointsNode, lateralNode,
+                           modelNode=None, interiorNode=None):
+        """Half-torus rib templates fitted to the rib segments and the lateral borders: a model node
+        of all ribs (cell array ``rib``) and a model node of the interior points the lung stage uses.
+        Returns ``(modelNode, interiorNode, RibCage)``."""
+        from .lateral_borders import lateral_borders
+        from .rib_cage import reconstruct_rib_cage
+        from .ribs import RIB_NAME, measure_ribs
+
+        frame = self._frameOf(paNode, PA)
+        masks = {name: mask for name, mask in mrml.segmentationNodeToMasks(ribSegmentationNode, paNode).items()
+                 if RIB_NAME.match(name) and mask.any()}
+        if not masks:
+            raise InputImageError(f"segmentation '{ribSegmentationNode.GetName()}' has no non-empty rib segment "
+                                  "(rib_left_<n> / rib_right_<n>)")
+        measurements = measure_ribs(masks, frame.spacing_mm)
+        borders = lateral_borders(mrml.markupsNodeToPoints(lateralPointsNode, self._frameOf(lateralNode, LATERAL),
+                                                           LATERAL), frame.lateral_shape)
+        cage = reconstruct_rib_cage(masks, measurements, borders, frame, progress=self._progress)
+        for name, reason in cage.skipped.items():
+            self._log(f"{name} has no 3D model: {reason}", logging.WARNING)
+        if not cage.meshes:
+            raise InputImageError("no rib could be reconstructed in 3D: " + "; ".join(cage.skipped.values()))
+        scene = paNode.GetScene()
+        modelNode = mrml.polyDataToModelNode(cage.merged(), scene, "Rib cage", modelNode, color=RIB_COLOR)
+        interiorNode = mrml.pointsToModelNode(cage.all_interior_points(), scene, "Rib cage interior points",
+                                              interiorNode)
+        interiorNode.GetDisplayNode().SetVisibility(False)
+        self.ribCage = cage
+        return modelNode, interiorNode, cage
+
+    # --- stage 5: the 3D lungs ------------------------------------------------------------
+    def reconstructLungs(self, lungSegmentationNode, paNode, lateralNode, interiorNode, lateralPointsNode=None,
+                         reduction=None, leftModelNode=None, rightModelNode=None):
+        """Lungs carved from the rib cage interior by the extruded PA lung fields, refined.
+        Returns ``(leftModelNode, rightModelNode, LungModels)``; ``refineLungs`` then moves the slider."""
+        from .lateral_borders import lateral_borders
+        from .lungs3d import LungOptions, LungRefiner, reconstruct_lungs
+
+        frame = self._frameOf(paNode, PA)
+        mask = self._lungMask(lungSegmentationNode, paNode)
+        if mask is None or not mask.any():
+            raise InputImageError("the lung segmentation is empty: segment the lung fields first")
+        borders = None
+        if lateralPointsNode is not None:
+            borders = lateral_borders(mrml.markupsNodeToPoints(lateralPointsNode, self._frameOf(lateralNode, LATERAL),
+                                                               LATERAL), frame.lateral_shape)
+        options = LungOptions()
+        if reduction is not None:
+            options.reduction = float(reduction)
+        lungs = reconstruct_lungs(mask, mrml.modelNodeToPoints(interiorNode), frame, borders=borders,
+                                  pa_image=mrml.radiographFromVolumeNode(paNode, PA).pixels,
+                                  lateral_image=mrml.radiographFromVolumeNode(lateralNode, LATERAL).pixels,
+                                  options=options, progress=self._progress)
+        for warning in lungs.warnings:
+            self._log(warning, logging.WARNING)
+        scene = paNode.GetScene()
+        leftModelNode = mrml.polyDataToModelNode(lungs.meshes["left"], scene, "Left lung", leftModelNode,
+                                                 LUNG_COLORS["lung_left"], 0.6)
+        rightModelNode = mrml.polyDataToModelNode(lungs.meshes["right"], scene, "Right lung", rightModelNode,
+                                                  LUNG_COLORS["lung_right"], 0.6)
+        raw = lungs.stages.get("intersection", {})
+        self.lungRefiners = {side: LungRefiner(raw[side]) for side in ("left", "right") if side in raw}
+        self.lungModelNodes = {"left": leftModelNode, "right": rightModelNode}
+        for side, volume in lungs.volumes_ml.items():
+            self._log(f"{side.capitalize()} lung: {volume:.0f} mL")
+        return leftModelNode, rightModelNode, lungs
+
+    def refineLungs(self, reduction: float):
+        """The slider path: decimate + subdivide the cached intersections again at ``reduction`` and
+        update the lung model nodes (nothing else is recomputed). Returns the two polydata."""
+        refiners = getattr(self, "lungRefiners", None)
+        if not refiners:
+            raise InputImageError("reconstruct the lungs first: there is nothing to refine")
+        refined = {}
+        for side, refiner in refiners.items():
+            refined[side] = refiner.refine(float(reduction))
+            node = self.lungModelNodes.get(side)
+            if node is not None and node.GetScene() is not None:
+                node.SetAndObservePolyData(refined[side])
+        return refined
+
+    # --- stage 6: volume and clipping -------------------------------------------------------
+    def reconstructVolume(self, paNode, lateralNode, lungModelNodes, voxelMm=1.0, volumeNode=None,
+                          clippedNode=None, method=None):
+        """The two-view volume (inverse Radon per axial slice) and its copy clipped to the lungs,
+        volume-rendered in the 3D view. Returns ``(volumeNode, clippedNode)``."""
+        import vtk
+
+        from .volume_recon import clip_volume, lung_mask_volume, reconstruct_volume
+
+        frame = self._frameOf(paNode, PA)
+        pa = mrml.radiographFromVolumeNode(paNode, PA)
+        lateral = mrml.radiographFromVolumeNode(lateralNode, LATERAL)
+        kwargs = {} if method is None else {"method": method}
+        volume = reconstruct_volume(pa.pixels, lateral.pixels, frame, voxel_mm=float(voxelMm),
+                                    progress=self._progress, **kwargs)
+        append = vtk.vtkAppendPolyData()
+        for node in lungModelNodes:
+            if node is None or node.GetPolyData() is None:
+                raise InputImageError("reconstruct the lungs first: a lung model is missing")
+            append.AddInputData(node.GetPolyData())
+        append.Update()
+        clipped = clip_volume(volume, lung_mask_volume(append.GetOutput(), volume.shape, float(voxelMm)))
+        scene = paNode.GetScene()
+        volumeNode = mrml.frameVolumeToNode(volume, voxelMm, scene, "Two-view volume", volumeNode)
+        clippedNode = mrml.frameVolumeToNode(clipped, voxelMm, scene, "Volume clipped to the lungs", clippedNode)
+        try:
+            mrml.showVolumeRendering(clippedNode)
+        except Exception as exc:  # volume rendering is a display nicety; the volumes stay valid without it
+            self._log(f"Volume rendering of the clipped volume is not available: {exc}", logging.WARNING)
+        return volumeNode, clippedNode
+
+    # --- helpers -----------------------------------------------------------------------------
+    def _frameOf(self, node, view) -> ImageFrame:
+        frame = mrml.imageFrameFromNode(node) if node is not None else None
+        if frame is None:
+            raise InputImageError(f"the {view} image is not placed in the image frame: place the pair first")
+        if node.GetAttribute(VIEW_ATTRIBUTE) not in (None, view):
+            raise InputImageError(f"volume '{node.GetName()}' is the {node.GetAttribute(VIEW_ATTRIBUTE)} image, "
+                                  f"not the {view} image")
+        return frame
+
+    @staticmethod
+    def _lungMask(lungSegmentationNode, paNode):
+        if lungSegmentationNode is None:
+            return None
+        masks = mrml.segmentationNodeToMasks(lungSegmentationNode, paNode, names=("lung_left", "lung_right"))
+        if not masks:
+            return None
+        return np.logical_or.reduce(list(masks.values()))
 
     @staticmethod
     def imageFrameFromNode(node) -> ImageFrame | None:

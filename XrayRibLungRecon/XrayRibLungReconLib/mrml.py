@@ -26,6 +26,10 @@ from .radiograph import Radiograph, normalize_view
 
 __all__ = [
     "curveToMarkupsNode",
+    "modelNodeToPoints",
+    "pointsToModelNode",
+    "polyDataToModelNode",
+    "showVolumeRendering",
     "markupsNodeToPoints",
     "masksToSegmentationNode",
     "pointsToMarkupsNode",
@@ -406,3 +410,84 @@ def tableFromRows(rows: list[dict], scene, name: str, node=None):
             table.SetValue(r, c, vtk.vtkVariant(float(value) if isinstance(value, (int, float)) else str(value)))
     node.Modified()
     return node
+
+
+# --- models: ribs, lungs, rib-cage interior points ------------------------------------------------
+
+def polyDataToModelNode(polydata, scene, name: str, node=None, color=None, opacity: float = 1.0):
+    """A model node showing ``polydata`` (RAS mm), with a display node in the 3D view."""
+    node = _newOrExistingNode(scene, node, "vtkMRMLModelNode", name)
+    node.SetAndObservePolyData(polydata)
+    node.CreateDefaultDisplayNodes()
+    display = node.GetDisplayNode()
+    if display is not None:
+        if color is not None:
+            display.SetColor(*color)
+        display.SetOpacity(float(opacity))
+        display.SetScalarVisibility(False)
+        display.SetVisibility2D(True)
+    return node
+
+
+def pointsToModelNode(points_ras: np.ndarray, scene, name: str, node=None, color=(1.0, 1.0, 0.0)):
+    """A model node of vertices (N x 3 RAS mm), e.g. the rib cage's interior points."""
+    import vtk
+    from vtk.util.numpy_support import numpy_to_vtk
+
+    points_ras = np.asarray(points_ras, float).reshape(-1, 3)
+    points = vtk.vtkPoints()
+    points.SetData(numpy_to_vtk(np.ascontiguousarray(points_ras), deep=True))
+    polydata = vtk.vtkPolyData()
+    polydata.SetPoints(points)
+    vertices = vtk.vtkCellArray()
+    for index in range(len(points_ras)):
+        vertices.InsertNextCell(1)
+        vertices.InsertCellPoint(index)
+    polydata.SetVerts(vertices)
+    node = polyDataToModelNode(polydata, scene, name, node, color)
+    if node.GetDisplayNode() is not None:
+        node.GetDisplayNode().SetPointSize(4.0)
+    return node
+
+
+def modelNodeToPoints(node) -> np.ndarray:
+    """The points (N x 3 RAS mm) of a model node."""
+    from vtk.util.numpy_support import vtk_to_numpy
+
+    polydata = node.GetPolyData() if node is not None else None
+    if polydata is None or polydata.GetNumberOfPoints() == 0:
+        raise GeometryError(f"model '{node.GetName() if node is not None else None}' has no points")
+    return vtk_to_numpy(polydata.GetPoints().GetData()).astype(float)
+
+
+def showVolumeRendering(volumeNode, preset: str = "CT-Chest-Contrast-Enhanced"):
+    """Volume-render ``volumeNode`` in the 3D view (a preset when Slicer has its presets)."""
+    import slicer
+
+    logic = slicer.modules.volumerendering.logic()
+    display = logic.GetFirstVolumeRenderingDisplayNode(volumeNode)
+    if display is None:
+        display = logic.CreateDefaultVolumeRenderingNodes(volumeNode)
+    presetNode = logic.GetPresetByName(preset) if hasattr(logic, "GetPresetByName") else None
+    if presetNode is not None:
+        display.GetVolumePropertyNode().Copy(presetNode)
+    else:  # no presets (plain Python): a grey ramp over the volume's positive values
+        _rampVolumeProperty(display.GetVolumePropertyNode(), volumeNode)
+    display.SetVisibility(True)
+    return display
+
+
+def _rampVolumeProperty(propertyNode, volumeNode) -> None:
+    array = volumeNodeToArray(volumeNode)[0]
+    positive = array[array > 0]
+    high = float(np.percentile(positive, 99.5)) if positive.size else 1.0
+    volumeProperty = propertyNode.GetVolumeProperty()
+    opacity = volumeProperty.GetScalarOpacity()
+    opacity.RemoveAllPoints()
+    opacity.AddPoint(0.0, 0.0)
+    opacity.AddPoint(1e-6 * high, 0.0)
+    opacity.AddPoint(high, 0.15)
+    colors = volumeProperty.GetRGBTransferFunction()
+    colors.RemoveAllPoints()
+    colors.AddRGBPoint(0.0, 0.0, 0.0, 0.0)
+    colors.AddRGBPoint(high, 1.0, 0.95, 0.85)

@@ -1,4 +1,4 @@
-"""A minimal headless Slicer for tests: a MRML scene plus the module logics the
+"""A minimal headless Slicer: a MRML scene plus the module logics the
 project uses, built from the ``slicer-core`` wheel (no Qt, no Slicer app).
 
 It follows the start-up order of Slicer's core application (crosshair node,
