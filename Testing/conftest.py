@@ -22,8 +22,8 @@ if TESTING_DIR not in sys.path:
 
 
 @pytest.fixture
-def mrml_scene(tmp_path):
-    """A fresh ``vtkMRMLScene`` installed as ``slicer.mrmlScene`` (removed afterwards)."""
+def headless_slicer(tmp_path):
+    """A fresh ``HeadlessScene`` (scene + module logics) installed as ``slicer.mrmlScene`` (removed afterwards)."""
     try:
         import slicer  # noqa: F401  (slicer-core wheel)
     except ImportError as exc:
@@ -32,6 +32,12 @@ def mrml_scene(tmp_path):
 
     harness = HeadlessScene(cache_dir=tmp_path / "slicer-cache").install()
     try:
-        yield harness.scene
+        yield harness
     finally:
         harness.close()
+
+
+@pytest.fixture
+def mrml_scene(headless_slicer):
+    """A fresh ``vtkMRMLScene`` installed as ``slicer.mrmlScene`` (removed afterwards)."""
+    return headless_slicer.scene

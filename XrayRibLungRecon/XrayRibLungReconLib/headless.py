@@ -98,3 +98,58 @@ class HeadlessScene:
                 else:
                     setattr(slicer, name, value)
             self._previous = None
+
+
+class OffscreenThreeDView:
+    """A 3D view of a headless scene rendered offscreen (EGL) by Slicer's own displayable
+    managers: models, volume rendering, segmentations and markups, as the 3D view shows them."""
+
+    MANAGERS = ("vtkMRMLModelDisplayableManager", "vtkMRMLVolumeRenderingDisplayableManager",
+                "vtkMRMLSegmentationsDisplayableManager3D", "vtkMRMLMarkupsDisplayableManager")
+
+    def __init__(self, headless: HeadlessScene, size=(400, 400)):
+        os.environ.setdefault("VTK_DEFAULT_OPENGL_WINDOW", "vtkEGLRenderWindow")
+        import vtk
+
+        self.window = vtk.vtkRenderWindow()
+        self.window.SetOffScreenRendering(1)
+        self.window.SetSize(*size)
+        self.renderer = vtk.vtkRenderer()
+        self.window.AddRenderer(self.renderer)
+        self.interactor = vtk.vtkRenderWindowInteractor()
+        self.interactor.SetRenderWindow(self.window)
+        self.view_node = headless.scene.AddNewNodeByClass("vtkMRMLViewNode")
+        self.view_node.SetLayoutName("1")
+        self.view_node.SetBoxVisible(False)  # the box and axis labels would shrink the data on reset
+        self.view_node.SetAxisLabelsVisible(False)
+        factory = slicer.vtkMRMLThreeDViewDisplayableManagerFactory.GetInstance()
+        factory.SetMRMLApplicationLogic(headless.app_logic)
+        for name in self.MANAGERS:
+            if not factory.IsDisplayableManagerRegistered(name):
+                factory.RegisterDisplayableManager(name)
+        self.managers = factory.InstantiateDisplayableManagers(self.renderer)
+        self.managers.SetMRMLDisplayableNode(self.view_node)
+
+    def render(self, direction=(0.0, 1.0, 0.0)):
+        """RGB numpy image (rows, cols, 3) looking at the scene's content from ``direction`` (RAS)."""
+        import numpy as np
+        import vtk
+        from vtk.util.numpy_support import vtk_to_numpy
+
+        camera = self.renderer.GetActiveCamera()
+        camera.SetFocalPoint(0.0, 0.0, 0.0)
+        camera.SetPosition(*direction)
+        camera.SetViewUp(0.0, 0.0, 1.0)
+        self.renderer.ResetCamera()
+        self.window.Render()
+        grab = vtk.vtkWindowToImageFilter()
+        grab.SetInput(self.window)
+        grab.SetInputBufferTypeToRGB()
+        grab.Update()
+        image = grab.GetOutput()
+        width, height, _ = image.GetDimensions()
+        return vtk_to_numpy(image.GetPointData().GetScalars()).reshape(height, width, 3)[::-1].copy()
+
+    def close(self) -> None:
+        self.managers.SetMRMLDisplayableNode(None)
+        self.window.Finalize()

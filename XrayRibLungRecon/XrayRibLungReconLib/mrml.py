@@ -485,7 +485,7 @@ def _rampVolumeProperty(propertyNode, volumeNode) -> None:
     opacity = volumeProperty.GetScalarOpacity()
     opacity.RemoveAllPoints()
     opacity.AddPoint(0.0, 0.0)
-    opacity.AddPoint(1e-6 * high, 0.0)
+    opacity.AddPoint(0.02 * high, 0.0)  # voxels at 0 (outside the clip) stay transparent
     opacity.AddPoint(high, 0.15)
     colors = volumeProperty.GetRGBTransferFunction()
     colors.RemoveAllPoints()

@@ -18,10 +18,17 @@ from .radiograph import LATERAL, PA
 
 def _headless_scene():
     try:
+        import vtk
+
         from .headless import HeadlessScene
     except ImportError as exc:
         raise XrayReconError(f"writing a Slicer scene needs slicer-core (pip install slicer-core): {exc}") from exc
-    return HeadlessScene()
+    shown = vtk.vtkObject.GetGlobalWarningDisplay()
+    vtk.vtkObject.GlobalWarningDisplayOff()  # no volume-rendering presets outside Slicer: a grey ramp is used
+    try:
+        return HeadlessScene()
+    finally:
+        vtk.vtkObject.SetGlobalWarningDisplay(shown)
 
 
 def add_to_scene(result, scene) -> dict:
