@@ -19,76 +19,7 @@ pytest.importorskip("slicer", reason="slicer-core is not installed (pip install 
 
 import slicer  # noqa: E402
 
-from XrayRibLungReconLib.compat import ScriptedLoadableModuleLogic  # noqa: E402
-
-MODULE_FILE = Path(__file__).resolve().parents[1] / "XrayRibLungRecon" / "XrayRibLungRecon.py"
-
-
-class _WithinRange:
-    def __init__(self, minimum, maximum):
-        self.minimum, self.maximum = minimum, maximum
-
-
-class _ScriptedLoadableModule:
-    def __init__(self, parent):
-        self.parent = parent
-
-
-class _ScriptedLoadableModuleWidget:
-    def __init__(self, parent=None):
-        self.parent = parent
-
-
-class _ScriptedLoadableModuleTest(unittest.TestCase):
-    def delayDisplay(self, message, requestedDelay=None, msec=None):
-        pass
-
-
-class _QTimer:
-    """Stands in for ``qt.QTimer``: records its settings; ``start`` runs the callback at once."""
-
-    def __init__(self):
-        self.callbacks, self.interval, self.single_shot, self.active = [], 0, False, False
-
-    def setSingleShot(self, value):
-        self.single_shot = value
-
-    def setInterval(self, value):
-        self.interval = value
-
-    def connect(self, signal, callback):
-        self.callbacks.append(callback)
-
-    def start(self):
-        for callback in self.callbacks:
-            callback()
-
-    def stop(self):
-        self.active = False
-
-
-@pytest.fixture
-def entry_module(monkeypatch, mrml_scene):
-    stubs = {
-        "slicer.ScriptedLoadableModule": {
-            "ScriptedLoadableModule": _ScriptedLoadableModule,
-            "ScriptedLoadableModuleWidget": _ScriptedLoadableModuleWidget,
-            "ScriptedLoadableModuleTest": _ScriptedLoadableModuleTest,
-            "ScriptedLoadableModuleLogic": ScriptedLoadableModuleLogic,
-        },
-        "slicer.parameterNodeWrapper": {"parameterNodeWrapper": lambda cls: cls, "WithinRange": _WithinRange},
-        "slicer.i18n": {"tr": lambda text: text, "translate": lambda context, text: text},
-        "qt": {"QTimer": _QTimer},
-    }
-    for name, attributes in stubs.items():
-        module = types.ModuleType(name)
-        module.__dict__.update(attributes)
-        monkeypatch.setitem(sys.modules, name, module)
-    spec = importlib.util.spec_from_file_location("XrayRibLungRecon", MODULE_FILE)
-    module = importlib.util.module_from_spec(spec)
-    monkeypatch.setitem(sys.modules, "XrayRibLungRecon", module)
-    spec.loader.exec_module(module)
-    return module
+from slicer_app_stubs import MODULE_FILE, entry_module  # noqa: E402, F401  (the fixture)
 
 
 def test_self_test_body_passes_headless(entry_module):
