@@ -24,7 +24,10 @@ from slicer_app_stubs import MODULE_FILE, entry_module  # noqa: E402, F401  (the
 
 def test_self_test_body_passes_headless(entry_module):
     test = entry_module.XrayRibLungReconTest()
-    test.runTest()  # setUp clears the scene, then places a synthetic pair and checks the matrices
+    test.runTest()  # every stage on the sample pair (the last test; its nodes stay in the scene)
+    assert slicer.mrmlScene.GetFirstNodeByName("Volume clipped to the lungs") is not None
+    test.setUp()
+    test.test_placeVolumeNodePair()  # places a synthetic pair and checks the matrices
     names = {slicer.mrmlScene.GetNthNodeByClass(i, "vtkMRMLScalarVolumeNode").GetName()
              for i in range(slicer.mrmlScene.GetNumberOfNodesByClass("vtkMRMLScalarVolumeNode"))}
     assert names == {"TestPA", "TestLateral", "TestLateral (image frame)"}  # the resampled copy is new

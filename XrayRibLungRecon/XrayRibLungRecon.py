@@ -70,9 +70,13 @@ class XrayRibLungRecon(ScriptedLoadableModule):
         self.parent.contributors = ["XrayRibLungRecon developers"]
         self.parent.helpText = _(
             "Patient-specific 3D model of the rib cage and the lungs from one posterior-anterior (PA) and one "
-            "lateral chest radiograph. This first step places both images in a common 3D image frame: the PA "
-            "image in the coronal plane and the lateral image in the sagittal plane, resampled to one pixel "
-            "spacing with their rows aligned."
+            "lateral chest radiograph. Work top to bottom: place both images in a common 3D image frame (PA in "
+            "the coronal plane, lateral in the sagittal plane); segment the lung fields and the ribs on the PA "
+            "image (correct any segment in the Segment Editor); measure the ribs; click the rib cage's rear "
+            "(P1, P2, ...) and front (A) borders on the lateral image, with a local contrast aid at the cursor; "
+            "reconstruct the rib cage from half-torus templates and the lungs inside it, smoothing them with "
+            "the polygon-reduction slider; and reconstruct an approximate volume from the two views, clipped to "
+            "the lungs and volume-rendered."
         )
         self.parent.helpText += "<p>" + _(
             'See the <a href="{url}">module documentation</a> for a tutorial and the Python API.'
@@ -787,6 +791,8 @@ class XrayRibLungReconTest(ScriptedLoadableModuleTest):
         """Run as few or as many tests as needed here."""
         self.setUp()
         self.test_placeVolumeNodePair()
+        self.setUp()
+        self.test_pipelineOnSamplePair()
 
     def test_placeVolumeNodePair(self):
         """Two synthetic single-slice volumes (0.5 mm and 0.4 mm) are placed in a 0.5 mm frame."""
@@ -821,6 +827,37 @@ class XrayRibLungReconTest(ScriptedLoadableModuleTest):
         np.testing.assert_allclose(paRas, frame.pa_pixel_to_ras(10, 20), atol=1e-9)
         self.assertEqual(slicer.util.arrayFromVolume(placedLateral).shape, (1, 88, 72))
         self.delayDisplay("Test passed")
+
+
+    def test_pipelineOnSamplePair(self):
+        """Every stage on the sample pair, from its true rib masks and border points (skipped without them)."""
+        dataDir = _sampleDataDirectory()
+        truth = os.path.join(dataDir or "", "truth")
+        if dataDir is None or not os.path.isdir(os.path.join(truth, "ribs")):
+            self.delayDisplay("Sample pair not found: pipeline test skipped")
+            return
+        from XrayRibLungReconLib import mrml
+        from XrayRibLungReconLib.points import read_points_csv
+        from XrayRibLungReconLib.ribs import load_rib_masks
+
+        logic = XrayRibLungReconLogic()
+        paNode, lateralNode, frame = logic.loadRadiographPair(
+            os.path.join(dataDir, SAMPLE_FILES["PA"]), os.path.join(dataDir, SAMPLE_FILES["lateral"]))
+        lungs, _result = logic.segmentLungFields(paNode)
+        ribs = mrml.masksToSegmentationNode(load_rib_masks(os.path.join(truth, "ribs"), frame.pa_shape), paNode)
+        points = mrml.pointsToMarkupsNode(read_points_csv(os.path.join(truth, "lateral_points.csv")), frame,
+                                          "lateral", slicer.mrmlScene, "Lateral points")
+        self.delayDisplay("Reconstructing the rib cage")
+        cage, interior, ribCage = logic.reconstructRibCage(ribs, paNode, points, lateralNode)
+        self.assertGreaterEqual(len(ribCage.meshes), 20)
+        self.delayDisplay("Reconstructing the lungs")
+        left, right, lungModels = logic.reconstructLungs(lungs, paNode, lateralNode, interior, points)
+        for side in ("left", "right"):
+            self.assertGreater(lungModels.volumes_ml[side], 200.0)
+        volume, clipped = logic.reconstructVolume(paNode, lateralNode, [left, right], voxelMm=3.0)
+        clippedArray = slicer.util.arrayFromVolume(clipped)
+        self.assertTrue(0.0 < float((clippedArray != 0).mean()) < 0.6)
+        self.delayDisplay("Pipeline test passed")
 
 
 def _ijkToRas(volumeNode):
