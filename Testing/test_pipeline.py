@@ -177,3 +177,20 @@ def test_batch_reports_a_failing_case_and_runs_the_others(tmp_path, capsys):
         rows = {row["case"]: row for row in csv.DictReader(handle)}
     assert rows["missing"]["status"] == "bad input" and "nothing.png" in rows["missing"]["reason"]
     assert rows["single"]["status"] == "bad input" and "lateral" in rows["single"]["reason"]
+
+
+def test_a_lateral_exposed_higher_is_aligned_from_the_images(tmp_path):
+    from XrayRibLungReconLib.radiograph import load_radiograph, save_radiograph
+
+    lateral = load_radiograph(LATERAL_FILE, LATERAL)
+    padded = np.pad(lateral.pixels, ((30, 0), (0, 0)), mode="edge")  # exposed 21 mm higher: its top shows more
+    shifted = Radiograph(padded, lateral.spacing_mm, LATERAL, "shifted")
+    save_radiograph(tmp_path / "lateral.nrrd", shifted)
+    code = main(["--quiet", "reconstruct", "--pa", str(PA_FILE), "--lateral", str(tmp_path / "lateral.nrrd"),
+                 *TRUE_INPUTS, "--no-volume", "--out", str(tmp_path / "out")])
+    assert code == 0
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert summary["view_alignment"]["offset_mm"] == pytest.approx(-21.0, abs=1.5)
+    assert summary["frame"]["lateral_offset_mm"] == pytest.approx(21.0, abs=1.5)
+    assert any("estimated" in w for w in summary["warnings"])
+    assert len(summary["ribs_reconstructed"]) >= 20

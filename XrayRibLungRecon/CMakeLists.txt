@@ -27,6 +27,7 @@ set(MODULE_PYTHON_SCRIPTS
   XrayRibLungReconLib/rib_cage.py
   XrayRibLungReconLib/lungs3d.py
   XrayRibLungReconLib/volume_recon.py
+  XrayRibLungReconLib/view_alignment.py
   XrayRibLungReconLib/pipeline.py
   XrayRibLungReconLib/metrics.py
   XrayRibLungReconLib/render.py

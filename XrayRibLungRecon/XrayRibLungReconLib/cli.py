@@ -88,7 +88,7 @@ def load_pair(args):
                               invert=args.invert, flip_columns=args.flip_lateral)
     spacing = common_spacing(pa.spacing_mm, lateral.spacing_mm, args.common_spacing)
     pa, lateral = pa.resampled(spacing), lateral.resampled(spacing)
-    frame = ImageFrame(spacing, pa.shape, lateral.shape, args.lateral_offset)
+    frame = ImageFrame(spacing, pa.shape, lateral.shape, args.lateral_offset or 0.0)
     return pa, lateral, frame
 
 
@@ -209,7 +209,8 @@ def _inputs_and_options(args):
     inputs = ReconstructionInputs(lung_mask_pa=args.lung_mask_pa, rib_masks=args.rib_masks,
                                   rib_seeds=args.rib_seeds, lateral_points=args.lateral_points)
     options = ReconstructionOptions(common_spacing_mm=args.common_spacing, lateral_offset_mm=args.lateral_offset,
-                                    reduction=args.reduction, volume=not args.no_volume, voxel_mm=args.voxel)
+                                    align_views=not args.no_align_views, reduction=args.reduction,
+                                    volume=not args.no_volume, voxel_mm=args.voxel)
     return inputs, options
 
 
@@ -420,8 +421,9 @@ def _add_pair_options(parser, required=True):
     parser.add_argument("--pa-spacing", type=float, help="pixel spacing (mm) of the PA image")
     parser.add_argument("--lateral-spacing", type=float, help="pixel spacing (mm) of the lateral image")
     parser.add_argument("--common-spacing", type=float, help="spacing (mm) both views are resampled to")
-    parser.add_argument("--lateral-offset", type=float, default=0.0,
-                        help="height (mm) of the lateral image's top above the PA image's top")
+    parser.add_argument("--lateral-offset", type=float, default=None,
+                        help="height (mm) of the lateral image's top above the PA image's top (default: 0, or for "
+                             "reconstruct estimated from the images with the scale between the views)")
     parser.add_argument("--flip-lateral", action="store_true", help="mirror a lateral whose sternum is on the right")
     parser.add_argument("--invert", action="store_true", help="the images store the lungs bright")
 
@@ -437,6 +439,8 @@ def _add_reconstruct_options(parser, inputs=True):
     parser.add_argument("--reduction", type=float, help="lung polygon reduction fraction (default: learned)")
     parser.add_argument("--voxel", type=float, default=1.0, help="voxel size (mm) of the reconstructed volume")
     parser.add_argument("--no-volume", action="store_true", help="skip the volume reconstruction and clipping")
+    parser.add_argument("--no-align-views", action="store_true",
+                        help="do not estimate the lateral view's offset and scale from the images")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -523,7 +527,7 @@ def build_parser() -> argparse.ArgumentParser:
                           help="end to end with the rib seeds and lateral points a careful user clicks "
                                "(--no-with-clicks: the automatic proposals)")
     validate.add_argument("--end-to-end-only", action="store_true", help="skip the run from the true 2D inputs")
-    validate.set_defaults(common_spacing=None, lateral_offset=0.0, lung_mask_pa=None, rib_masks=None,
+    validate.set_defaults(common_spacing=None, lateral_offset=None, lung_mask_pa=None, rib_masks=None,
                           rib_seeds=None, lateral_points=None)
     _add_reconstruct_options(validate, inputs=False)
     validate.set_defaults(run=run_validate)

@@ -41,7 +41,8 @@ class ReconstructionOptions:
     """Choices of the pipeline; None means the stage's own default."""
 
     common_spacing_mm: float | None = None
-    lateral_offset_mm: float = 0.0
+    lateral_offset_mm: float | None = None  # None: estimated from the images (with the scale) when reliable
+    align_views: bool = True  # estimate the lateral offset and scale (view_alignment.py) unless given
     reduction: float | None = None  # lung refinement polygon reduction fraction
     volume: bool = True  # run step 6 (volume reconstruction and clipping)
     voxel_mm: float = 1.0
@@ -68,6 +69,7 @@ class Reconstruction:
     lungs: object = None  # lungs3d.LungModels
     volume: np.ndarray | None = None
     volume_clipped: np.ndarray | None = None
+    alignment: object = None  # view_alignment.ViewAlignment when estimated
     sources: dict = field(default_factory=dict)  # stage -> GIVEN / AUTOMATIC
     warnings: list = field(default_factory=list)
     timings_s: dict = field(default_factory=dict)
@@ -80,11 +82,30 @@ class Reconstruction:
 # --- inputs on the frame grid -------------------------------------------------------------
 
 def place_pair(pa: Radiograph, lateral: Radiograph, options: ReconstructionOptions):
-    """Both views resampled to the common spacing: ``(pa, lateral, frame)``."""
+    """Both views resampled to the common spacing: ``(pa, lateral, frame, lateral_used, alignment)``.
+
+    Without a given lateral offset the offset and scale between the exposures are estimated
+    from the images; a trusted estimate corrects the lateral spacing (``lateral_used``) and
+    sets the frame's offset, an untrusted one is reported and not applied.
+    """
     spacing = common_spacing(pa.spacing_mm, lateral.spacing_mm, options.common_spacing_mm)
     pa_frame, lateral_frame = pa.resampled(spacing), lateral.resampled(spacing)
-    frame = ImageFrame(spacing, pa_frame.shape, lateral_frame.shape, options.lateral_offset_mm)
-    return pa_frame, lateral_frame, frame
+    offset, alignment = options.lateral_offset_mm, None
+    if offset is None and options.align_views:
+        from dataclasses import replace
+
+        from .view_alignment import estimate_view_alignment
+
+        alignment = estimate_view_alignment(pa_frame.pixels, lateral_frame.pixels, spacing)
+        if alignment.trusted and alignment.significant:
+            scale = alignment.applied_scale
+            if scale != 1.0:
+                lateral = replace(lateral, spacing_mm=tuple(v * scale for v in lateral.spacing_mm),
+                                  history=lateral.history + [alignment.describe()], warnings=list(lateral.warnings))
+                lateral_frame = lateral.resampled(spacing)
+            offset = -alignment.applied_offset_mm
+    frame = ImageFrame(spacing, pa_frame.shape, lateral_frame.shape, offset or 0.0)
+    return pa_frame, lateral_frame, frame, lateral, alignment
 
 
 def mask_on_frame(mask: np.ndarray, original: Radiograph, frame: ImageFrame, what: str) -> np.ndarray:
@@ -246,9 +267,11 @@ def reconstruct(pa: Radiograph, lateral: Radiograph, inputs: ReconstructionInput
     """Run every stage on a PA + lateral pair (original images; resampled here to the frame)."""
     inputs, options = inputs or ReconstructionInputs(), options or ReconstructionOptions()
     report = progress or (lambda fraction, message: None)
-    pa_frame, lateral_frame, frame = place_pair(pa, lateral, options)
-    result = Reconstruction(pa_frame, lateral_frame, frame, options,
+    pa_frame, lateral_frame, frame, lateral, alignment = place_pair(pa, lateral, options)
+    result = Reconstruction(pa_frame, lateral_frame, frame, options, alignment=alignment,
                             warnings=list(dict.fromkeys(pa.warnings + lateral.warnings)))
+    if alignment is not None and (alignment.significant or not alignment.trusted):
+        result.warnings.append(alignment.describe())
     steps = [
         ("lung fields", lambda sub: stage_lung_fields(result, inputs, pa, sub)),
         ("rib masks", lambda sub: stage_rib_masks(result, inputs, pa, sub)),
@@ -293,6 +316,7 @@ def summary(result: Reconstruction) -> dict:
         "inputs": {view.view: {"source": view.source, "spacing_mm": list(view.spacing_mm), "history": view.history}
                    for view in (result.pa, result.lateral)},
         "sources": result.sources,
+        "view_alignment": None if result.alignment is None else vars(result.alignment),
         "options": {k: v for k, v in vars(result.options).items()},
         "timings_s": dict(result.timings_s, total=round(sum(result.timings_s.values()), 3)),
         "peak_memory_mb": round(peak_memory_mb(), 1),
