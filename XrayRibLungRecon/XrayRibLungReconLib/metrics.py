@@ -71,13 +71,13 @@ def border_distance_mm(curve, truth_curve, spacing_mm: float) -> float:
 
 
 def score_lateral_borders(result, truth_points: dict) -> dict:
+    """Mean distance (mm) of automatic rear/front borders to the borders through the careful user's points."""
     from .lateral_borders import lateral_borders
 
     truth = lateral_borders(truth_points, result.frame.lateral_shape)
     scores = {f"{name}_border_mean_mm": border_distance_mm(result.borders[name], truth[name], result.frame.spacing_mm)
               for name in ("rear", "front") if name in result.borders and name in truth}
-    limit = 3.0 if result.sources.get("lateral points") == "given" else 6.0
-    return _entry(scores, {k: ("<=", limit) for k in scores})
+    return _entry(scores, {k: ("<=", 6.0) for k in scores})  # the target of automatic border points
 
 
 def score_rib_cage(result, ribs_3d: np.ndarray, voxel_mm: float) -> dict:
@@ -151,7 +151,8 @@ def score_reconstruction(result, simulation, end_to_end: bool = True) -> dict:
     if result.sources.get("rib masks") != "given":
         metrics["rib masks (PA)"] = score_rib_masks(result, simulation.rib_masks, truth["lung_mask_pa"])
         metrics["rib measurements"] = score_measurements(result, simulation.rib_masks)
-    metrics["lateral borders"] = score_lateral_borders(result, simulation.lateral_points)
+    if result.sources.get("lateral points") != "given":  # given points are the truth's own: nothing to score
+        metrics["lateral borders"] = score_lateral_borders(result, simulation.lateral_points)
     if result.rib_cage is not None:
         metrics["rib cage (3D)"] = score_rib_cage(result, simulation.ribs_3d, voxel_mm)
     if result.lungs is not None:

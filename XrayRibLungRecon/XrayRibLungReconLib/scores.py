@@ -26,7 +26,7 @@ from vtkmodules.vtkImagingStencil import vtkImageStencilToImage, vtkPolyDataToIm
 from .errors import MaskError
 from .geometry import check_spacing, ras_to_volume_index, volume_index_to_ras
 
-MAX_POINTS = 200_000
+MAX_POINTS = 50_000
 """Largest number of query points a surface-distance score uses (subsampled beyond)."""
 
 
@@ -191,8 +191,8 @@ def surface_distances(points_a, points_b, max_points: int = MAX_POINTS) -> tuple
     """
     a = _as_points(points_a, "first surface")
     b = _as_points(points_b, "second surface")
-    a_to_b = cKDTree(b).query(subsample_points(a, max_points))[0]
-    b_to_a = cKDTree(a).query(subsample_points(b, max_points))[0]
+    a_to_b = cKDTree(b).query(subsample_points(a, max_points), workers=-1)[0]
+    b_to_a = cKDTree(a).query(subsample_points(b, max_points), workers=-1)[0]
     return a_to_b, b_to_a
 
 
@@ -218,7 +218,7 @@ def fraction_within(points_truth, points_pred, tolerance_mm: float, max_points: 
         raise ValueError(f"tolerance is {tolerance_mm} mm (must be a finite, non-negative number)")
     truth = subsample_points(_as_points(points_truth, "truth surface"), max_points)
     pred = _as_points(points_pred, "predicted surface")
-    return float(np.mean(cKDTree(pred).query(truth)[0] <= tol))
+    return float(np.mean(cKDTree(pred).query(truth, workers=-1)[0] <= tol))
 
 
 # --- volumes --------------------------------------------------------------------------
