@@ -26,7 +26,7 @@ install-test: $(VENV)/.installed-test
 
 demo: install
 	$(BIN)/xrayriblungrecon demo --out $(OUT)
-	$(BIN)/xrayriblungrecon simulate --out $(OUT)/simulated
+	@echo "open $(OUT)/report.html"
 
 test: install-test
 	$(BIN)/python -m pytest
@@ -36,7 +36,7 @@ lint: install-test
 	$(BIN)/ruff check .
 
 benchmarks: install-test
-	$(BIN)/python Testing/benchmarks/benchmark_simulation.py
+	for script in Testing/benchmarks/benchmark_*.py; do $(BIN)/python $$script || exit 1; done
 
 clean:
 	rm -rf $(VENV) $(OUT) .pytest_cache

@@ -334,8 +334,9 @@ def run_demo(args) -> int:
         raise XrayReconError(f"sample pair not found in {folder} (run from the source tree or give --sample-dir)")
     args.pa, args.lateral, args.batch = str(pa), str(lateral), None
     for name, option in (("lateral_points.mrk.json", "lateral_points"), ("rib_seeds.mrk.json", "rib_seeds")):
-        if getattr(args, option) is None and args.sample_points and (folder / name).is_file():
-            setattr(args, option, str(folder / name))
+        clicks = folder / "truth" / name  # the points a careful user clicks on the sample pair
+        if getattr(args, option) is None and args.sample_points and clicks.is_file():
+            setattr(args, option, str(clicks))
     print(f"demo on the sample pair in {folder}")
     return run_reconstruct(args)
 
