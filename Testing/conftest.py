@@ -14,7 +14,7 @@ import sys
 
 import pytest
 
-pytest_plugins = ("sim_fixtures",)
+pytest_plugins = ("sim_fixtures", "slicer_app_stubs")
 
 TESTING_DIR = os.path.dirname(os.path.abspath(__file__))
 if TESTING_DIR not in sys.path:

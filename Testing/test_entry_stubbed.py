@@ -6,11 +6,9 @@ this catches import errors, wiring mistakes and the self-test's own bugs."""
 from __future__ import annotations
 
 import hashlib
-import importlib.util
 import sys
 import types
 import typing
-import unittest
 from pathlib import Path
 
 import pytest
@@ -18,8 +16,7 @@ import pytest
 pytest.importorskip("slicer", reason="slicer-core is not installed (pip install -e '.[test]')")
 
 import slicer  # noqa: E402
-
-from slicer_app_stubs import MODULE_FILE, entry_module  # noqa: E402, F401  (the fixture)
+from slicer_app_stubs import MODULE_FILE  # noqa: E402  (the entry_module fixture is a conftest plugin)
 
 
 def test_self_test_body_passes_headless(entry_module):

@@ -194,3 +194,12 @@ def test_a_lateral_exposed_higher_is_aligned_from_the_images(tmp_path):
     assert summary["frame"]["lateral_offset_mm"] == pytest.approx(21.0, abs=1.5)
     assert any("estimated" in w for w in summary["warnings"])
     assert len(summary["ribs_reconstructed"]) >= 20
+
+
+def test_demo_runs_every_stage_on_the_sample_pair(tmp_path):
+    assert main(["--quiet", "demo", "--out", str(tmp_path), "--no-volume"]) == 0
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["sources"] == {"lung fields": "automatic", "rib seeds": "given", "rib masks": "automatic",
+                                  "lateral points": "given"}
+    assert len(summary["ribs_reconstructed"]) >= 10
+    assert (tmp_path / "report.html").is_file() and (tmp_path / "lungs.vtp").is_file()

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import contextlib
 import types
-from pathlib import Path
 from unittest import mock
 
 import pytest
@@ -14,8 +13,8 @@ import pytest
 pytest.importorskip("slicer", reason="slicer-core is not installed (pip install -e '.[test]')")
 
 import slicer  # noqa: E402
+from slicer_app_stubs import MODULE_FILE  # noqa: E402  (the entry_module fixture is a conftest plugin)
 
-from slicer_app_stubs import MODULE_FILE, entry_module  # noqa: E402, F401  (the fixture)
 from XrayRibLungReconLib import mrml  # noqa: E402
 from XrayRibLungReconLib.points import read_points_csv  # noqa: E402
 from XrayRibLungReconLib.ribs import load_rib_masks  # noqa: E402

@@ -208,7 +208,10 @@ def stage_measurements(result: Reconstruction):
     result.measurements = measure_ribs(result.rib_masks, result.frame.spacing_mm)
     for name, reason in result.measurements.skipped.items():
         result.warnings.append(f"{name} left out of the measurements: {reason}")
-    result.measurements.rbar_px  # raises naming the problem when no two consecutive ribs were measured
+    if not result.measurements.spacings_px:
+        skipped = "; ".join(f"{name}: {reason}" for name, reason in result.measurements.skipped.items())
+        raise MaskError("the rib spacing rbar needs two consecutive measured ribs on one side"
+                        + (f" (left out: {skipped})" if skipped else ""))
 
 
 def stage_lateral_borders(result: Reconstruction, inputs: ReconstructionInputs, original_lateral: Radiograph):

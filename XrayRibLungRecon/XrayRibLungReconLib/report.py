@@ -22,16 +22,20 @@ RIB_PALETTE = [(230, 97, 1), (253, 184, 99), (178, 171, 210), (94, 60, 153), (27
 LUNG_RGB = {1: (70, 150, 240), 2: (245, 130, 70)}
 
 STYLE = """
-body{font-family:system-ui,-apple-system,Segoe UI,Helvetica,Arial,sans-serif;margin:24px auto;max-width:1180px;
-color:#1d232a;background:#fafbfc;line-height:1.45}
-h1{font-size:24px;margin:0 0 4px} h2{font-size:18px;margin:28px 0 8px;border-bottom:1px solid #d8dee4;padding-bottom:4px}
+body{font-family:system-ui,-apple-system,Segoe UI,Helvetica,Arial,sans-serif;margin:24px auto;
+max-width:1180px;color:#1d232a;background:#fafbfc;line-height:1.45}
+h1{font-size:24px;margin:0 0 4px}
+h2{font-size:18px;margin:28px 0 8px;border-bottom:1px solid #d8dee4;padding-bottom:4px}
 .sub{color:#57606a;margin:0 0 16px} .grid{display:flex;flex-wrap:wrap;gap:14px}
 figure{margin:0;background:#fff;border:1px solid #d8dee4;border-radius:6px;padding:8px}
 figcaption{font-size:13px;color:#57606a;margin-top:4px;max-width:560px}
-table{border-collapse:collapse;font-size:13px;background:#fff} td,th{border:1px solid #d8dee4;padding:3px 8px;text-align:right}
+table{border-collapse:collapse;font-size:13px;background:#fff}
+td,th{border:1px solid #d8dee4;padding:3px 8px;text-align:right}
 th{background:#f0f3f6} td:first-child,th:first-child{text-align:left}
-.kpi{display:flex;gap:14px;flex-wrap:wrap} .kpi div{background:#fff;border:1px solid #d8dee4;border-radius:6px;padding:8px 14px}
-.kpi b{display:block;font-size:22px} .warn{background:#fff8c5;border:1px solid #d4a72c;border-radius:6px;padding:8px 14px}
+.kpi{display:flex;gap:14px;flex-wrap:wrap}
+.kpi div{background:#fff;border:1px solid #d8dee4;border-radius:6px;padding:8px 14px}
+.kpi b{display:block;font-size:22px}
+.warn{background:#fff8c5;border:1px solid #d4a72c;border-radius:6px;padding:8px 14px}
 .ok{color:#1a7f37} .miss{color:#cf222e} .tag{font-size:12px;border-radius:10px;padding:1px 8px;background:#eaeef2}
 """
 
@@ -63,7 +67,7 @@ def _dot(draw, row, col, scale, color, radius=4):
 def pa_overlay(result) -> Image.Image:
     """The PA image with rib masks tinted, lung contours, rib anchor points and seeds."""
     rgb = _grey_rgb(result.pa.pixels)
-    for index, (name, mask) in enumerate(sorted(result.rib_masks.items())):
+    for index, (_, mask) in enumerate(sorted(result.rib_masks.items())):
         _tint(rgb, mask, RIB_PALETTE[index % len(RIB_PALETTE)], 0.35)
     image, scale = _scaled(Image.fromarray(rgb))
     draw = ImageDraw.Draw(image)
@@ -184,9 +188,10 @@ def _render_section(result) -> str:
 
 def build_report(result, metrics: dict | None = None, title: str = "Rib cage and lungs from two radiographs") -> str:
     """The report's HTML text for a ``pipeline.Reconstruction`` (and ``validate`` metrics)."""
+    sources = f"PA {html.escape(str(result.pa.source))} · lateral {html.escape(str(result.lateral.source))}"
     sections = [f"<h1>{html.escape(title)}</h1>",
-                f'<p class="sub">PA {html.escape(str(result.pa.source))} · lateral {html.escape(str(result.lateral.source))}'
-                f" · image frame {result.frame.spacing_mm:g} mm · {time.strftime('%Y-%m-%d %H:%M')}</p>"]
+                f'<p class="sub">{sources} · image frame {result.frame.spacing_mm:g} mm · '
+                f"{time.strftime('%Y-%m-%d %H:%M')}</p>"]
     kpis = []
     if result.lungs is not None:
         for side in ("left", "right"):
@@ -243,7 +248,8 @@ def metrics_section(metrics: dict) -> str:
             if target is not None and isinstance(value, (int, float)):
                 op, limit = target
                 met = value >= limit if op == ">=" else value <= limit
-                verdict = f'<span class="{"ok" if met else "miss"}">{"met" if met else "missed"} ({op} {limit:g})</span>'
+                word = "met" if met else "missed"
+                verdict = f'<span class="{"ok" if met else "miss"}">{word} ({op} {limit:g})</span>'
             rows.append([html.escape(stage), html.escape(name), _fmt(value, 3), verdict])
         if entry.get("plot"):
             plot = entry["plot"]
