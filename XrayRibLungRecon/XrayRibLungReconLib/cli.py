@@ -78,14 +78,8 @@ def run_simulate(args) -> int:
 def load_pair(args):
     """Load and check the PA + lateral pair of ``args``; return (pa, lateral, frame)."""
     from .geometry import ImageFrame, common_spacing
-    from .radiograph import LATERAL, PA, load_radiograph
 
-    def given(value, fallback):
-        return fallback if value is None else value
-
-    pa = load_radiograph(args.pa, PA, spacing_mm=given(args.pa_spacing, args.spacing), invert=args.invert)
-    lateral = load_radiograph(args.lateral, LATERAL, spacing_mm=given(args.lateral_spacing, args.spacing),
-                              invert=args.invert, flip_columns=args.flip_lateral)
+    pa, lateral = _load_originals(args)
     spacing = common_spacing(pa.spacing_mm, lateral.spacing_mm, args.common_spacing)
     pa, lateral = pa.resampled(spacing), lateral.resampled(spacing)
     frame = ImageFrame(spacing, pa.shape, lateral.shape, args.lateral_offset or 0.0)

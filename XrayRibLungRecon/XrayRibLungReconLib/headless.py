@@ -132,7 +132,6 @@ class OffscreenThreeDView:
 
     def render(self, direction=(0.0, 1.0, 0.0)):
         """RGB numpy image (rows, cols, 3) looking at the scene's content from ``direction`` (RAS)."""
-        import numpy as np
         import vtk
         from vtk.util.numpy_support import vtk_to_numpy
 

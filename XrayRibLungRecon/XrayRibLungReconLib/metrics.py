@@ -9,8 +9,15 @@ from __future__ import annotations
 
 import numpy as np
 
-from .scores import (dice, fraction_within, mask_scores_2d, mask_surface_points, mesh_surface_points,
-                     surface_distance_scores, volume_scores)
+from .scores import (
+    dice,
+    fraction_within,
+    mask_scores_2d,
+    mask_surface_points,
+    mesh_surface_points,
+    surface_distance_scores,
+    volume_scores,
+)
 
 LUNG_LABELS = {"left": 1, "right": 2}
 

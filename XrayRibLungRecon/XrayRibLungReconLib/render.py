@@ -24,8 +24,8 @@ LUNG_COLORS = {1: (0.35, 0.65, 0.95), 2: (0.95, 0.55, 0.35)}
 
 def _render_window(size):
     os.environ.setdefault("VTK_DEFAULT_OPENGL_WINDOW", "vtkEGLRenderWindow")
-    from vtkmodules.vtkRenderingCore import vtkRenderer, vtkRenderWindow
     import vtkmodules.vtkRenderingOpenGL2  # noqa: F401  (registers the OpenGL back end)
+    from vtkmodules.vtkRenderingCore import vtkRenderer, vtkRenderWindow
 
     renderer = vtkRenderer()
     renderer.SetBackground(1.0, 1.0, 1.0)
@@ -37,8 +37,8 @@ def _render_window(size):
 
 
 def _actor(polydata, color, opacity=1.0):
-    from vtkmodules.vtkRenderingCore import vtkActor, vtkPolyDataMapper
     from vtkmodules.vtkFiltersCore import vtkPolyDataNormals
+    from vtkmodules.vtkRenderingCore import vtkActor, vtkPolyDataMapper
 
     normals = vtkPolyDataNormals()
     normals.SetInputData(polydata)
