@@ -26,9 +26,21 @@ def _rib_labels(modelNode) -> set:
     return set(vtk_to_numpy(modelNode.GetPolyData().GetCellData().GetArray("rib")).tolist())
 
 
-@pytest.fixture
-def stages(headless_slicer):
+@pytest.fixture(scope="module")
+def module_slicer(tmp_path_factory):
+    """One headless scene for this module (the stages take seconds): the tests below that change
+    nodes come after those that only read them, and the bundle round trip, which clears the scene, is last."""
+    from XrayRibLungReconLib.headless import HeadlessScene
+
+    harness = HeadlessScene(cache_dir=tmp_path_factory.mktemp("slicer-cache")).install()
+    yield harness
+    harness.close()
+
+
+@pytest.fixture(scope="module")
+def stages(module_slicer):
     """Every stage run through the logic; returns the logic, the nodes and the headless scene."""
+    headless_slicer = module_slicer
     logic = XrayRibLungReconLogic()
     messages = []
     logic.logCallback = messages.append
@@ -72,35 +84,6 @@ def slicer_vr_display(volumeNode):
     return slicer.modules.volumerendering.logic().GetFirstVolumeRenderingDisplayNode(volumeNode)
 
 
-def test_segment_edits_feed_the_next_stage(stages):
-    logic, nodes = stages
-    segmentation = nodes["ribs"].GetSegmentation()
-    segmentation.RemoveSegment(segmentation.GetSegmentIdBySegmentName("rib_right_5"))  # the user deletes a rib
-    cage, interior, _ = logic.reconstructRibCage(nodes["ribs"], nodes["pa"], nodes["points"], nodes["lateral"],
-                                                 nodes["cage"], nodes["interior"])
-    assert cage is nodes["cage"]  # the model is updated, not duplicated
-    assert 12 + 5 not in _rib_labels(cage) and 5 in _rib_labels(cage)
-    masks = mrml.segmentationNodeToMasks(nodes["lungs"], nodes["pa"])
-    left = masks["lung_left"].copy()
-    rows = np.nonzero(left.any(axis=1))[0]
-    left[rows[len(rows) // 2]:] = False  # the user erases the lower half of the left lung field
-    mrml.masksToSegmentationNode({"lung_left": left}, nodes["pa"], segmentationNode=nodes["lungs"])
-    before = nodes["lung_models"].volumes_ml["left"]
-    _, _, lungs = logic.reconstructLungs(nodes["lungs"], nodes["pa"], nodes["lateral"], interior, nodes["points"],
-                                         leftModelNode=nodes["left"], rightModelNode=nodes["right"])
-    assert lungs.volumes_ml["left"] < 0.85 * before
-
-
-def test_the_reduction_slider_only_refines_again(stages):
-    logic, nodes = stages
-    fine = logic.refineLungs(0.1)["left"].GetNumberOfPoints()
-    refined = logic.refineLungs(0.9)
-    assert nodes["left"].GetPolyData() is refined["left"]
-    assert refined["left"].GetNumberOfPoints() < 0.5 * fine
-    with pytest.raises(XrayReconError, match="reconstruct the lungs first"):
-        XrayRibLungReconLogic().refineLungs(0.5)
-
-
 def test_the_local_contrast_aid_follows_the_cursor(stages):
     logic, nodes = stages
     frame = nodes["frame"]
@@ -120,18 +103,25 @@ def test_offscreen_3d_view_shows_ribs_lungs_and_the_clipped_volume(stages):
     from XrayRibLungReconLib.headless import OffscreenThreeDView
 
     logic, nodes = stages
-    logic.reconstructVolume(nodes["pa"], nodes["lateral"], [nodes["left"], nodes["right"]], voxelMm=2.0)
+    _, clipped = logic.reconstructVolume(nodes["pa"], nodes["lateral"], [nodes["left"], nodes["right"]], voxelMm=2.0)
+    volumeRendering = slicer_vr_display(clipped)
+    for node in _nodes(nodes["headless"].scene, "vtkMRMLVolumeRenderingDisplayNode"):
+        node.SetVisibility(node is volumeRendering)  # this test's clipped volume only
     nodes["points"].GetDisplayNode().SetVisibility(False)
     view = OffscreenThreeDView(nodes["headless"], size=(300, 300))
     try:
         everything = view.render().astype(int)
+        volumeRendering.SetVisibility(False)
         nodes["cage"].GetDisplayNode().SetVisibility(False)
         lungs = view.render().astype(int)
+        volumeRendering.SetVisibility(True)
         for side in ("left", "right"):
             nodes[side].GetDisplayNode().SetVisibility(False)
         volume = view.render().astype(int)
     finally:
         view.close()
+        for node in (nodes["cage"], nodes["left"], nodes["right"]):
+            node.GetDisplayNode().SetVisibility(True)
     r, g, b = (everything[..., n] for n in range(3))
     bone = (r > 150) & (g > 140) & (b > 100) & (abs(r - g) < 40) & (r - b > 20)
     assert bone.sum() > 1000, bone.sum()
@@ -142,12 +132,42 @@ def test_offscreen_3d_view_shows_ribs_lungs_and_the_clipped_volume(stages):
     assert 300 < shown.sum() < 0.8 * shown.size, shown.sum()
 
 
+def test_the_reduction_slider_only_refines_again(stages):
+    logic, nodes = stages
+    fine = logic.refineLungs(0.1)["left"].GetNumberOfPoints()
+    refined = logic.refineLungs(0.9)
+    assert nodes["left"].GetPolyData() is refined["left"]
+    assert refined["left"].GetNumberOfPoints() < 0.5 * fine
+    with pytest.raises(XrayReconError, match="reconstruct the lungs first"):
+        XrayRibLungReconLogic().refineLungs(0.5)
+
+
+def test_segment_edits_feed_the_next_stage(stages):
+    logic, nodes = stages
+    segmentation = nodes["ribs"].GetSegmentation()
+    segmentation.RemoveSegment(segmentation.GetSegmentIdBySegmentName("rib_right_5"))  # the user deletes a rib
+    cage, interior, _ = logic.reconstructRibCage(nodes["ribs"], nodes["pa"], nodes["points"], nodes["lateral"],
+                                                 nodes["cage"], nodes["interior"])
+    assert cage is nodes["cage"]  # the model is updated, not duplicated
+    assert 12 + 5 not in _rib_labels(cage) and 5 in _rib_labels(cage)
+    masks = mrml.segmentationNodeToMasks(nodes["lungs"], nodes["pa"])
+    left = masks["lung_left"].copy()
+    rows = np.nonzero(left.any(axis=1))[0]
+    left[rows[len(rows) // 2]:] = False  # the user erases the lower half of the left lung field
+    mrml.masksToSegmentationNode({"lung_left": left}, nodes["pa"], segmentationNode=nodes["lungs"])
+    before = nodes["lung_models"].volumes_ml["left"]
+    _, _, lungs = logic.reconstructLungs(nodes["lungs"], nodes["pa"], nodes["lateral"], interior, nodes["points"],
+                                         leftModelNode=nodes["left"], rightModelNode=nodes["right"])
+    assert lungs.volumes_ml["left"] < 0.85 * before
+
+
 def test_the_scene_round_trips_through_a_bundle(stages, tmp_path):
     _, nodes = stages
     headless = nodes["headless"]
     path = tmp_path / "scene.mrb"
     assert headless.scene.WriteToMRB(str(path))
-    names_before = {n.GetName() for n in _nodes(headless.scene, "vtkMRMLDisplayableNode")}
+    names_before = {n.GetName() for n in _nodes(headless.scene, "vtkMRMLDisplayableNode") if n.GetSaveWithScene()}
+    assert "Local contrast" not in names_before  # the cursor aid is not saved with the scene
     headless.scene.Clear(0)
     assert not _nodes(headless.scene, "vtkMRMLModelNode")
     assert headless.scene.ReadFromMRB(str(path))

@@ -1,0 +1,144 @@
+"""Rib segmentation from seeds and seed proposal, on small synthetic PA images (2 mm pixels)."""
+
+import numpy as np
+import pytest
+
+from XrayRibLungReconLib.errors import GeometryError, InputImageError, MaskError
+from XrayRibLungReconLib.rib_segmentation import (
+    check_seeds,
+    estimate_midline,
+    parse_seed_label,
+    propose_rib_seeds,
+    segment_ribs,
+)
+from XrayRibLungReconLib.scores import dice
+
+SPACING = 2.0
+SHAPE = (150, 170)  # 300 x 340 mm
+MIDLINE = 85.0
+LEVEL = 12.5  # px between consecutive ribs (25 mm)
+
+
+def rib_arc(number, side):
+    """Centreline of a synthetic rib: a C about its medial end, open toward the spine (px)."""
+    sign = 1 if side == "left" else -1
+    centre_row = 30 + number * LEVEL
+    phi = np.deg2rad(np.linspace(-90, 35, 400))
+    reach, drop = 48.0, 26.0
+    return centre_row + drop * np.sin(phi), MIDLINE + sign * (15 + reach * np.cos(phi))
+
+
+def synthetic_pa(noise=0.01, seed=0):
+    rows, cols = np.mgrid[0:SHAPE[0], 0:SHAPE[1]].astype(float)
+    lung = np.zeros(SHAPE, bool)
+    for sign in (1, -1):
+        lung |= ((rows - 75) / 55) ** 2 + ((cols - (MIDLINE + sign * 40)) / 30) ** 2 <= 1
+    image = np.where(lung, 0.25, 0.55)
+    image[np.abs(cols - MIDLINE) < 8] = 0.8  # spine
+    truth = {}
+    for side in ("left", "right"):
+        for number in (2, 3, 4, 5):
+            r, c = rib_arc(number, side)
+            mask = np.zeros(SHAPE, bool)
+            for rr, cc in zip(r, c):
+                mask |= (rows - rr) ** 2 + (cols - cc) ** 2 <= 2.5 ** 2
+            truth[f"rib_{side}_{number}"] = mask
+            image = image + 0.25 * mask
+    image = image + np.random.default_rng(seed).normal(0, noise, SHAPE)
+    return image.astype(np.float32), truth, lung
+
+
+def lateral_seeds(truth):
+    """A click on each rib's lateral arc (its lateral-most centreline point)."""
+    seeds = {}
+    for name in truth:
+        _, side, number = name.split("_")
+        r, c = rib_arc(int(number), side)
+        i = np.argmax(np.abs(c - MIDLINE))
+        seeds[("L" if side == "left" else "R") + number] = (float(r[i]), float(c[i]))
+    return seeds
+
+
+@pytest.fixture(scope="module")
+def phantom():
+    return synthetic_pa()
+
+
+def test_segments_each_seeded_rib(phantom):
+    image, truth, lung = phantom
+    masks = segment_ribs(image, SPACING, lateral_seeds(truth), lung_mask=lung)
+    assert set(masks) == set(truth)
+    for name, mask in masks.items():
+        assert mask.shape == SHAPE and mask.dtype == bool
+        assert dice(mask, truth[name]) > 0.6, name
+
+
+def test_jittered_seeds_and_no_lung_mask(phantom):
+    image, truth, _ = phantom
+    rng = np.random.default_rng(1)
+    seeds = {k: (r + rng.uniform(-1, 1), c + rng.uniform(-1, 1)) for k, (r, c) in lateral_seeds(truth).items()}
+    masks = segment_ribs(image, SPACING, seeds)
+    assert np.mean([dice(masks[n], truth[n]) for n in truth]) > 0.6
+
+
+def test_single_seed(phantom):
+    image, truth, lung = phantom
+    masks = segment_ribs(image, SPACING, {"L4": lateral_seeds(truth)["L4"]}, lung_mask=lung)
+    assert list(masks) == ["rib_left_4"]
+    assert dice(masks["rib_left_4"], truth["rib_left_4"]) > 0.5
+
+
+def test_midline(phantom):
+    image, _, lung = phantom
+    assert abs(estimate_midline(image, SPACING, lung) - MIDLINE) <= 2
+    assert abs(estimate_midline(image, SPACING) - MIDLINE) <= 2
+
+
+@pytest.mark.parametrize("seeds, words", [
+    ({"L3": (500.0, 120.0)}, ["L3", "outside"]),
+    ({"L3": (60.0, 30.0)}, ["L3", "wrong side"]),
+    ({"R3": (60.0, 140.0)}, ["R3", "wrong side"]),
+    ({"L3": (60.0, 130.0), "L03": (70.0, 130.0)}, ["L3", "L03", "two seeds"]),
+    ({"X3": (60.0, 130.0)}, ["X3"]),
+    ({"L13": (60.0, 130.0)}, ["L13"]),
+    ({"L3": (float("nan"), 130.0)}, ["L3", "not finite"]),
+    ({"L3": (60.0,)}, ["L3"]),
+    ({}, ["no rib seeds"]),
+])
+def test_bad_seeds_name_the_seed(phantom, seeds, words):
+    image, _, _ = phantom
+    with pytest.raises(GeometryError) as info:
+        segment_ribs(image, SPACING, seeds)
+    for word in words:
+        assert word in str(info.value)
+
+
+def test_bad_images():
+    with pytest.raises(InputImageError):
+        segment_ribs(np.zeros((3, 4, 5)), 1.0, {"L3": (1, 1)})
+    with pytest.raises(InputImageError):
+        segment_ribs(np.ones((50, 50)), 1.0, {"L3": (10, 40)})
+    with pytest.raises(MaskError):
+        segment_ribs(np.random.rand(50, 50), 1.0, {"L3": (10, 40)}, lung_mask=np.ones((10, 10), bool))
+    with pytest.raises(ValueError):
+        segment_ribs(np.random.rand(50, 50), 0.0, {"L3": (10, 40)})
+
+
+def test_labels():
+    assert parse_seed_label("L3") == ("left", 3)
+    assert parse_seed_label("R12") == ("right", 12)
+    assert check_seeds({"R1": (5, 5)}, (10, 20), 10.0) == {("right", 1): (5.0, 5.0)}
+
+
+def test_proposed_seeds_lie_in_ribs(phantom):
+    image, truth, lung = phantom
+    seeds = propose_rib_seeds(image, SPACING, lung)
+    assert len(seeds) >= 4 and {label[0] for label in seeds} == {"L", "R"}
+    inside = 0
+    for label, (row, col) in seeds.items():
+        side = "left" if label[0] == "L" else "right"
+        assert (col > MIDLINE) == (side == "left")
+        inside += any(mask[int(round(row)), int(round(col))] for name, mask in truth.items() if side in name)
+    assert inside >= 0.75 * len(seeds)
+    with pytest.raises(MaskError):
+        propose_rib_seeds(image, SPACING, np.zeros(SHAPE, bool))

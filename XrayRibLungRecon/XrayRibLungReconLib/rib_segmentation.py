@@ -1,0 +1,652 @@
+"""Semi-automatic rib segmentation in the PA radiograph (method.md section 1), after Plourde et al.
+
+From one seed point per rib (``L<n>`` / ``R<n>``: rib ``n`` of the patient's left / right
+side; the patient's left is the image's right), each rib is followed from the spine
+around its lateral arc by its two nearly parallel edges:
+
+1. **Oriented edge filtering**: the image minus its background (Gaussian, ``background_sigma_mm``)
+   is differentiated at ``edge_sigma_mm``; the gradient is steerable, so the derivative
+   across any direction is two multiplications. A rib of half-height ``h`` centred at
+   ``p`` with normal ``n`` has a rising edge at ``p - h n`` and a falling edge at
+   ``p + h n``: its response is the weaker of the two (``min``), so a single edge
+   (lung apex, diaphragm) or a plain bright area does not count as a rib. Gradients are
+   divided by their local RMS, so faint ribs over the heart count like ribs in the lungs.
+2. **Following the rib** by dynamic programming in polar coordinates about a centre on
+   the rib's medial end column (``medial_gap_mm`` from the midline: nearer, the spine hides
+   the rib) at the seed's height. In the PA view a rib is a C open toward the spine: its
+   distance from that centre rises from the medial end (polar angle -90 deg, straight up)
+   to the lateral arc, then falls along the anterior part (direction prior). The path
+   maximises the summed edge-pair response with the normal of each step, passes within
+   ``seed_tolerance_mm`` of the seed, and may only start falling in the lateral arc's
+   sector. Steps are limited in slope and penalised by it. A seed well inside the lung
+   (on the posterior part) gets centres tried down to two rib levels below it.
+3. **Ribs of one side together**: the medial ends of consecutive ribs lie at consecutive
+   vertebral levels. With three or more seeds on a side, the medial ends are placed on a
+   ladder ``top + (n - 1) * level`` (each within ``level_tolerance``) that maximises the
+   ribs' summed scores; with two, a chain keeps them ``level_spacing_mm`` apart; a single
+   seed uses only its ratio of drop to lateral reach (``drop_ratio``).
+4. **Posterior bands** (with a lung mask): the bright bands crossing the lung field half
+   way out are posterior ribs, numbered from the lung apex (``posterior_band_seeds``). A
+   seed on the lateral arc, where the arcs of neighbouring ribs overlap, is also made to
+   pass through its rib's band, unless that costs the path more than ``band_score_loss``
+   of its score (then the band's number is taken to be wrong).
+5. **Extent and fill**: the anterior part ends where the edge-pair response fades (at most
+   ``max_anterior_drop`` below the lateral arc). Along the path the rib's half-height is
+   the ``h`` with the best response (median smoothed); the mask is filled between the two
+   edges (quadrilaterals between consecutive path steps).
+
+Lengths are in mm and converted with the pixel spacing, so results do not depend on
+the resolution. ``propose_rib_seeds`` proposes seeds from the image (the user corrects
+them). Errors name the seed.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import ndimage
+
+from .errors import GeometryError, InputImageError, MaskError
+from .geometry import check_spacing
+
+SEED_LABEL = re.compile(r"^([LR])(\d+)$")
+NUMBER_OF_RIBS = 12
+LEVEL_MM = 23.0  # typical vertical distance between consecutive ribs (vertebral level)
+
+
+@dataclass
+class RibSegmentationOptions:
+    """Parameters of rib segmentation; lengths in mm, angles in degrees."""
+
+    background_sigma_mm: float = 12.0  # removed background (soft tissue, lung density)
+    edge_sigma_mm: float = 1.2  # scale of the rib edges
+    contrast_window_mm: float = 15.0  # window of the local gradient normalisation
+    half_heights_mm: tuple = (4.0, 5.5, 7.0, 8.5)  # rib half-heights tried (ribs are 8-17 mm tall in PA)
+    angle_step_deg: float = 2.0  # polar angle step of the path
+    radial_step_mm: float = 1.0  # radial resolution of the path
+    max_slope: float = 1.5  # largest radial change per step, relative to the step's arc length
+    slope_penalty: float = 0.2  # cost of a step's slope squared
+    seed_tolerance_mm: float = 4.0  # the path passes this close to the seed (less than a rib half-height)
+    turn_sector_deg: float = 25.0  # the lateral arc (where the path may turn) starts this far above the centre
+    drop_ratio: tuple = (0.25, 1.1)  # medial end's height above the lateral arc / lateral reach, for one rib
+    level_spacing_mm: tuple = (12.0, 36.0)  # vertical distance between medial ends of consecutive ribs
+    level_tolerance: float = 0.25  # a rib's medial end may be this share of a level off its rung
+    first_rib_rise: float = 0.7  # rib 1's medial end may be this many levels above its rung
+    missing_rib_penalty: float = 20.0  # score of a rib with no path on its rung
+    medial_gap_mm: float = 30.0  # the rib is hidden by the spine closer than this to the midline
+    fade_ratio: float = 0.3  # the anterior part ends where the response falls below this share
+    max_anterior_drop: float = 0.5  # and at most this far below the lateral arc, in units of lateral reach
+    height_smoothing: int = 7  # median window (path steps) of the half-height along the rib
+    recentre: bool = False  # a second pass about the lateral arc found by the first
+    lateral_arc_share: float = 0.75  # a seed this far out toward the lung's side (at its row) is on the arc
+    posterior_search_levels: float = 2.0  # how far below a posterior seed the lateral arc is sought
+    use_posterior_bands: bool = True  # with a lung mask, also pass through the rib's numbered posterior band
+    band_score_loss: float = 0.15  # unless that lowers the path's score by more than this share
+
+
+@dataclass
+class RibPath:
+    """A rib's centreline on the PA image (pixels) with its normals, half-heights and response."""
+
+    name: str
+    rows: np.ndarray
+    cols: np.ndarray
+    normals: np.ndarray  # (N, 2) unit normals (row, col)
+    half_heights_px: np.ndarray
+    response: np.ndarray
+    keep: np.ndarray  # the part that is the visible rib
+    score: float = 0.0
+    meta: dict = field(default_factory=dict)
+
+
+# --- seeds -----------------------------------------------------------------------------------
+
+def parse_seed_label(label: str) -> tuple[str, int]:
+    """``'L3'`` -> ``('left', 3)``; ``GeometryError`` for anything else."""
+    match = SEED_LABEL.match(str(label).strip())
+    if not match or not 1 <= int(match.group(2)) <= NUMBER_OF_RIBS:
+        raise GeometryError(f"rib seed {label!r}: labels are L<n> (patient's left) or R<n> (right), n = 1-12")
+    return ("left" if match.group(1) == "L" else "right"), int(match.group(2))
+
+
+def check_seeds(seeds: dict, shape, midline_col: float) -> dict[tuple[str, int], tuple[float, float]]:
+    """Validate seeds ``{label: (row, col)}``: labels, inside the image, one per rib, on the
+    rib's side of the spine (left ribs on the image's right). Returns ``{(side, n): (row, col)}``."""
+    if not seeds:
+        raise GeometryError("no rib seeds given: one point L<n> / R<n> inside each rib to segment")
+    checked, labels = {}, {}
+    for label, point in seeds.items():
+        key = parse_seed_label(label)
+        try:
+            row, col = (float(v) for v in point)
+        except (TypeError, ValueError) as exc:
+            raise GeometryError(f"rib seed {label}: expected (row, col), got {point!r}") from exc
+        if not (np.isfinite(row) and np.isfinite(col)):
+            raise GeometryError(f"rib seed {label} is not finite: ({row}, {col})")
+        if not (-0.5 <= row <= shape[0] - 0.5 and -0.5 <= col <= shape[1] - 0.5):
+            raise GeometryError(f"rib seed {label} at row {row:.1f}, col {col:.1f} is outside the PA image "
+                                f"({shape[0]} x {shape[1]} px)")
+        if key in checked:
+            raise GeometryError(f"rib seeds {labels[key]} and {label} are two seeds for one rib ({key[0]} {key[1]})")
+        side = key[0]
+        if (side == "left") != (col > midline_col):
+            where = "right" if side == "left" else "left"
+            raise GeometryError(f"rib seed {label} at col {col:.0f} is on the wrong side of the spine (midline at "
+                                f"col {midline_col:.0f}): the patient's {side} ribs are on the image's {where}")
+        checked[key], labels[key] = (row, col), label
+    return checked
+
+
+# --- image features --------------------------------------------------------------------------
+
+def normalized_image(pa: np.ndarray) -> np.ndarray:
+    image = np.asarray(pa, dtype=np.float64)
+    if image.ndim != 2:
+        raise InputImageError(f"the PA image must be 2D, got shape {image.shape}")
+    low, high = np.percentile(image, [0.5, 99.5])
+    if not high > low:
+        raise InputImageError("the PA image has no contrast (it is blank)")
+    return np.clip((image - low) / (high - low), 0.0, 1.0)
+
+
+def edge_features(pa: np.ndarray, spacing_mm: float, options: RibSegmentationOptions) -> dict[str, np.ndarray]:
+    """The background-free image and its gradient (per px), normalised by the local gradient RMS."""
+    image = normalized_image(pa)
+    detail = image - ndimage.gaussian_filter(image, options.background_sigma_mm / spacing_mm)
+    sigma = options.edge_sigma_mm / spacing_mm
+    grad_row = ndimage.gaussian_filter(detail, sigma, order=(1, 0))
+    grad_col = ndimage.gaussian_filter(detail, sigma, order=(0, 1))
+    rms = np.sqrt(ndimage.gaussian_filter(grad_row ** 2 + grad_col ** 2, options.contrast_window_mm / spacing_mm))
+    rms += 1e-6 * (rms.max() + 1e-12)
+    return {"detail": detail, "grad_row": grad_row / rms, "grad_col": grad_col / rms}
+
+
+def estimate_midline(pa: np.ndarray, spacing_mm: float, lung_mask: np.ndarray | None = None) -> float:
+    """The spine's midline column (px). With a lung mask: the middle of the gap between the two
+    lung fields over their upper half (the upper mediastinum, above the heart); without: the
+    brightest column (spine and mediastinum) of the central 40 % over rows 15-50 % of the height."""
+    if lung_mask is not None and np.any(lung_mask):
+        middles = []
+        rows = np.nonzero(np.any(lung_mask, axis=1))[0]
+        for row in range(int(rows.min()), int(rows.min() + 0.5 * (rows.max() - rows.min())) + 1):
+            cols = np.nonzero(lung_mask[row])[0]
+            if cols.size < 2:
+                continue
+            gaps = np.diff(cols)
+            widest = int(np.argmax(gaps))
+            if gaps[widest] * spacing_mm > 5.0:
+                middles.append(0.5 * (cols[widest] + cols[widest + 1]))
+        if middles:
+            return float(np.median(middles))
+    image = normalized_image(pa)
+    height, width = image.shape
+    profile = image[int(0.15 * height):int(0.5 * height) + 1].mean(axis=0)
+    profile = ndimage.gaussian_filter1d(profile, 5.0 / spacing_mm)
+    low, high = int(0.3 * width), int(0.7 * width)
+    return float(low + np.argmax(profile[low:high]))
+
+
+# --- following one rib -----------------------------------------------------------------------
+
+def _sample(image: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    return ndimage.map_coordinates(image, np.stack([rows, cols]), order=1, mode="nearest")
+
+
+@dataclass
+class _PolarProblem:
+    """The path's nodes (K angles x J radii) and the gain of every step (K, J, D)."""
+
+    centre: tuple[float, float]
+    side_sign: int
+    phis: np.ndarray
+    radii: np.ndarray
+    steps: np.ndarray
+    gain: np.ndarray
+    half: np.ndarray
+    normal_row: np.ndarray
+    normal_col: np.ndarray
+    response: np.ndarray
+
+    def point(self, k, j):
+        phi, radius = self.phis[k], self.radii[j]
+        return (self.centre[0] + radius * np.sin(phi), self.centre[1] + self.side_sign * radius * np.cos(phi))
+
+
+def _polar_problem(features, spacing_mm, centre, side, max_radius_px, options) -> _PolarProblem:
+    """Nodes about ``centre`` (row, col) and the edge-pair response of every step between them."""
+    sign = 1 if side == "left" else -1
+    step = np.deg2rad(options.angle_step_deg)
+    phis = np.arange(-np.pi / 2, np.pi / 2 + 1e-9, step)
+    dr = options.radial_step_mm / spacing_mm
+    radii = np.arange(3.0 / spacing_mm, max_radius_px, dr)
+    phi, radius = np.meshgrid(phis, radii, indexing="ij")
+    rows = centre[0] + radius * np.sin(phi)
+    cols = centre[1] + sign * radius * np.cos(phi)
+    shape = features["detail"].shape
+    inside = (rows >= 0) & (rows <= shape[0] - 1) & (cols >= 0) & (cols <= shape[1] - 1)
+    reach = max(2, int(np.ceil(options.max_slope * radii.max() * step / dr)))
+    steps = np.arange(-reach, reach + 1)
+    radial = steps[None, None, :] * dr  # radial change of each step (px)
+    along = radius[..., None] * step  # arc length of each step (px)
+    slope = np.abs(radial) / along
+    length = np.hypot(radial, along)
+    # unit normal of the step (radial, along) in image (row, col): -(along) e_r + (radial) e_phi
+    a, b = -along / length, radial / length
+    e_r = (np.sin(phi)[..., None], sign * np.cos(phi)[..., None])
+    e_phi = (np.cos(phi)[..., None], -sign * np.sin(phi)[..., None])
+    normal_row, normal_col = a * e_r[0] + b * e_phi[0], a * e_r[1] + b * e_phi[1]
+    r0, c0 = np.broadcast_to(rows[..., None], a.shape), np.broadcast_to(cols[..., None], a.shape)
+    response = np.full(a.shape, -np.inf)
+    half = np.zeros(a.shape)
+    for half_mm in options.half_heights_mm:
+        h = half_mm / spacing_mm
+        rin, cin = r0 - h * normal_row, c0 - h * normal_col
+        rout, cout = r0 + h * normal_row, c0 + h * normal_col
+        rising = normal_row * _sample(features["grad_row"], rin, cin) + normal_col * _sample(features["grad_col"],
+                                                                                              rin, cin)
+        falling = normal_row * _sample(features["grad_row"], rout, cout) + normal_col * _sample(
+            features["grad_col"], rout, cout)
+        pair = np.minimum(rising, -falling)
+        better = pair > response
+        response[better], half[better] = pair[better], h
+    response = np.where(inside[..., None], response, -0.5)
+    gain = response - options.slope_penalty * slope ** 2
+    gain[slope > options.max_slope] = -np.inf
+    return _PolarProblem(centre, sign, phis, radii, steps, gain, half, normal_row, normal_col, response)
+
+
+def _score_to_go(problem: _PolarProblem, constraints: dict, turn_k: int):
+    """Best path score from every start radius at -90 deg (dynamic programming from the
+    anterior end back), with its forward pointers. Phase 0: radius rising (posterior part),
+    phase 1: falling (anterior part), entered at or after ``turn_k``."""
+    gain, steps = problem.gain, problem.steps
+    n_angles, n_radii = gain.shape[:2]
+    value = np.full((n_angles, 2, n_radii), -np.inf)
+    nxt = np.zeros((n_angles, 2, n_radii), np.int32)
+    nxt_phase = np.zeros((n_angles, 2, n_radii), np.int8)
+    value[-1] = 0.0
+    if n_angles - 1 in constraints:
+        value[-1][:, ~constraints[n_angles - 1]] = -np.inf
+    index = np.arange(n_radii)
+    for k in range(n_angles - 2, -1, -1):
+        for phase in (0, 1):
+            best = np.full(n_radii, -np.inf)
+            arg, arg_phase = np.zeros(n_radii, np.int32), np.zeros(n_radii, np.int8)
+            for i, d in enumerate(steps):
+                if (phase == 0 and d < 0) or (phase == 1 and d > 0):
+                    continue
+                target = index + d
+                valid = (target >= 0) & (target < n_radii)
+                target = np.clip(target, 0, n_radii - 1)
+                next_phases = (0, 1) if (phase == 0 and k + 1 >= turn_k) else (phase,)
+                for next_phase in next_phases:
+                    candidate = np.where(valid, gain[k, :, i] + value[k + 1, next_phase, target], -np.inf)
+                    better = candidate > best
+                    best[better], arg[better], arg_phase[better] = candidate[better], target[better], next_phase
+            value[k, phase], nxt[k, phase], nxt_phase[k, phase] = best, arg, arg_phase
+        if k in constraints:
+            value[k][:, ~constraints[k]] = -np.inf
+    return value, nxt, nxt_phase
+
+
+def _trace(problem: _PolarProblem, nxt, nxt_phase, start_j: int) -> RibPath:
+    n_angles = len(problem.phis)
+    js, phase = [int(start_j)], 0
+    for k in range(n_angles - 1):
+        j = js[-1]
+        js.append(int(nxt[k, phase, j]))
+        phase = int(nxt_phase[k, phase, j])
+    js = np.array(js)
+    ks = np.arange(n_angles)
+    step_index = np.clip(np.append(js[1:] - js[:-1], js[-1] - js[-2]) + problem.steps[-1], 0, len(problem.steps) - 1)
+    rows, cols = problem.point(ks, js)
+    normals = np.stack([problem.normal_row[ks, js, step_index], problem.normal_col[ks, js, step_index]], axis=1)
+    return RibPath("", rows, cols, normals, problem.half[ks, js, step_index].astype(float),
+                   problem.response[ks, js, step_index], np.ones(n_angles, bool))
+
+
+@dataclass
+class _RibCandidate:
+    """One rib's solved polar problem: the score of the best path for every medial-end row."""
+
+    key: tuple[str, int]
+    seed: tuple[float, float]
+    problem: _PolarProblem
+    start_value: np.ndarray  # (J,) best score starting at each radius at -90 deg
+    nxt: np.ndarray
+    nxt_phase: np.ndarray
+
+    def medial_rows(self) -> np.ndarray:
+        return self.problem.centre[0] - self.problem.radii
+
+
+def _solve_rib(features, spacing_mm, key, seed, midline, centre_row, options, lateral_reach_px=None,
+               band_point=None) -> _RibCandidate:
+    side = key[0]
+    sign = 1 if side == "left" else -1
+    # the polar centre sits on the rib's medial end column: medial of it the spine hides the rib
+    offset = min(options.medial_gap_mm / spacing_mm, 0.5 * abs(seed[1] - midline))
+    centre = (float(centre_row), float(midline + sign * offset))
+    reach = max(abs(seed[1] - centre[1]), 10.0 / spacing_mm)
+    if lateral_reach_px is not None:
+        reach = max(reach, lateral_reach_px - offset)
+    problem = _polar_problem(features, spacing_mm, centre, side, 1.3 * reach + 20.0 / spacing_mm, options)
+    seed_phi = np.arctan2(seed[0] - centre[0], sign * (seed[1] - centre[1]))
+    seed_k = int(np.argmin(np.abs(problem.phis - seed_phi)))
+    seed_radius = np.hypot(seed[0] - centre[0], seed[1] - centre[1])
+    seed_ok = np.abs(problem.radii - seed_radius) <= options.seed_tolerance_mm / spacing_mm
+    constraints = {seed_k: seed_ok}
+    if band_point is not None:  # the rib's posterior band, found on the band column
+        band_phi = np.arctan2(band_point[0] - centre[0], sign * (band_point[1] - centre[1]))
+        band_k = int(np.argmin(np.abs(problem.phis - band_phi)))
+        if band_k != seed_k:
+            band_radius = np.hypot(band_point[0] - centre[0], band_point[1] - centre[1])
+            constraints[band_k] = np.abs(problem.radii - band_radius) <= options.seed_tolerance_mm / spacing_mm
+    turn_k = int(np.searchsorted(problem.phis, min(-np.deg2rad(options.turn_sector_deg), seed_phi)))
+    value, nxt, nxt_phase = _score_to_go(problem, constraints, turn_k)
+    start = value[0, 0].copy()
+    drop = problem.radii / reach
+    start[(drop < options.drop_ratio[0]) | (drop > options.drop_ratio[1])] = -np.inf
+    if not np.isfinite(start).any():
+        start = value[0, 0].copy()
+    return _RibCandidate(key, seed, problem, start, nxt, nxt_phase)
+
+
+def _seed_candidate(features, spacing_mm, key, seed, midline, lung_mask, options, band_point=None) -> _RibCandidate:
+    """The polar problem of one seed. A seed near the lung's side (``lateral_arc_share`` of the
+    way from the midline to the lung's side on its row) is on the lateral arc: the
+    centre is at its height. A seed further in is on the posterior part, above the arc: centres
+    down to ``posterior_search_levels`` rib levels lower are tried and the best path kept."""
+    sign = 1 if key[0] == "left" else -1
+    if lung_mask is None:
+        return _solve_rib(features, spacing_mm, key, seed, midline, seed[0], options)
+    half = lung_mask & ((np.arange(lung_mask.shape[1])[None, :] - midline) * sign > 0)
+    band = max(1, int(round(5.0 / spacing_mm)))
+    row = int(round(seed[0]))
+    cols = np.nonzero(half[max(0, row - band):row + band + 1].any(axis=0))[0]
+    all_cols = np.nonzero(half.any(axis=0))[0]
+    if cols.size == 0 or all_cols.size == 0:
+        return _solve_rib(features, spacing_mm, key, seed, midline, seed[0], options)
+    edge_reach = (cols.max() - midline) if sign > 0 else (midline - cols.min())
+    lateral_reach = (all_cols.max() - midline) if sign > 0 else (midline - all_cols.min())
+    if abs(seed[1] - midline) >= options.lateral_arc_share * edge_reach:
+        alone = _solve_rib(features, spacing_mm, key, seed, midline, seed[0], options)
+        if band_point is not None and band_point[0] < seed[0]:
+            # the numbered band settles which posterior band the arc joins, unless it costs the path
+            # much (then the band's number is likely wrong)
+            banded = _solve_rib(features, spacing_mm, key, seed, midline, seed[0], options, band_point=band_point)
+            if np.max(banded.start_value) >= (1 - options.band_score_loss) * np.max(alone.start_value):
+                return banded
+        return alone
+    level = LEVEL_MM / spacing_mm
+    best = None
+    for k in range(int(2 * options.posterior_search_levels) + 1):
+        candidate = _solve_rib(features, spacing_mm, key, seed, midline, seed[0] + 0.5 * k * level, options,
+                               lateral_reach_px=lateral_reach)
+        if best is None or np.max(candidate.start_value) > np.max(best.start_value):
+            best = candidate
+    return best
+
+
+def _chain_medial_ends(candidates: list[_RibCandidate], spacing_mm: float, options) -> list[int]:
+    """Pick each rib's start radius so consecutive ribs' medial ends are a vertebral level apart
+    (``level_spacing_mm`` per rib number) and the summed path scores are best."""
+    low, high = (v / spacing_mm for v in options.level_spacing_mm)
+    total = [np.where(np.isfinite(candidates[0].start_value), candidates[0].start_value, -1e9)]
+    pointers = []
+    for previous, current in zip(candidates, candidates[1:]):
+        gap = current.key[1] - previous.key[1]
+        prev_rows, rows = previous.medial_rows(), current.medial_rows()
+        distance = rows[:, None] - prev_rows[None, :]
+        # the first rib curls up to T1: its visible medial end may lie as high as the second's
+        lowest = (gap - 1) * low if previous.key[1] == 1 else gap * low
+        allowed = (distance >= lowest) & (distance <= gap * high)
+        combined = np.where(allowed, total[-1][None, :], -np.inf)
+        best_prev = np.argmax(combined, axis=1)
+        best_value = combined[np.arange(len(rows)), best_prev]
+        own = np.where(np.isfinite(current.start_value), current.start_value, -1e9)
+        fallback = ~np.isfinite(best_value)  # no compatible medial end: let this rib restart the chain
+        best_prev[fallback] = int(np.argmax(total[-1]))
+        best_value[fallback] = total[-1].max() - 1e6
+        total.append(own + best_value)
+        pointers.append(best_prev)
+    chosen = [int(np.argmax(total[-1]))]
+    for pointer in reversed(pointers):
+        chosen.append(int(pointer[chosen[-1]]))
+    return chosen[::-1]
+
+
+def _ladder_medial_ends(candidates: list[_RibCandidate], spacing_mm: float, options) -> list[int]:
+    """Pick each rib's start radius with the medial ends on a ladder of vertebral levels,
+    ``row(n) = top + (n - 1) * level`` (``level`` within ``level_spacing_mm``), each rib within
+    ``level_tolerance`` levels of its rung (rib 1, which curls up to T1, may sit higher),
+    maximising the summed path scores."""
+    rows_all = np.concatenate([c.medial_rows() for c in candidates])
+    step = options.radial_step_mm / spacing_mm
+    grid = np.arange(np.floor(rows_all.min()), np.ceil(rows_all.max()) + step, step)
+    missing = -options.missing_rib_penalty
+    table = []
+    for c in candidates:
+        values = np.where(np.isfinite(c.start_value), c.start_value, missing)
+        order = np.argsort(c.medial_rows())
+        table.append(np.interp(grid, c.medial_rows()[order], values[order], left=missing, right=missing))
+    numbers = np.array([c.key[1] for c in candidates])
+    best_total, best = -np.inf, None
+    low, high = options.level_spacing_mm
+    for level_mm in np.arange(max(low, 14.0), min(high, 32.0) + 1e-9, 0.5):
+        level = level_mm / spacing_mm
+        tol = options.level_tolerance * level
+        for top in grid:
+            total, picks = 0.0, []
+            for number, values in zip(numbers, table):
+                rung = top + (number - 1) * level
+                lo = rung - (options.first_rib_rise * level if number == 1 else tol)
+                window = (grid >= lo) & (grid <= rung + tol)
+                if not window.any():
+                    total += missing
+                    picks.append(rung)
+                    continue
+                i = int(np.argmax(np.where(window, values, -np.inf)))
+                total += values[i]
+                picks.append(grid[i])
+            if total > best_total:
+                best_total, best = total, picks
+    return [int(np.argmin(np.abs(c.medial_rows() - row))) for c, row in zip(candidates, best)]
+
+
+def _lateral_index(path: RibPath, midline: float, sign: int) -> int:
+    return int(np.argmax((path.cols - midline) * sign))
+
+
+def _trim(path: RibPath, spacing_mm: float, midline: float, sign: int, options) -> np.ndarray:
+    """The visible rib: lateral of ``medial_gap_mm`` from the midline, and the anterior part
+    up to where the edge-pair response fades (or ``max_anterior_drop`` below the lateral arc)."""
+    keep = np.ones(len(path.rows), bool)
+    lateral = _lateral_index(path, midline, sign)
+    posterior = keep[: lateral + 1]
+    reference = np.median(path.response[: lateral + 1][posterior]) if posterior.any() else np.median(path.response)
+    smooth = ndimage.uniform_filter1d(path.response, 5, mode="nearest")
+    reach = (path.cols[lateral] - midline) * sign
+    for i in range(lateral + 1, len(path.rows)):
+        if smooth[i] < options.fade_ratio * reference or path.rows[i] - path.rows[lateral] > (
+                options.max_anterior_drop * reach):
+            keep[i:] = False
+            break
+    return keep
+
+
+def _fill(path: RibPath, shape) -> np.ndarray:
+    """The mask between the rib's two edges (quadrilaterals between consecutive kept steps)."""
+    from skimage import draw
+
+    mask = np.zeros(shape, bool)
+    upper = np.stack([path.rows, path.cols], 1) - path.half_heights_px[:, None] * path.normals
+    lower = np.stack([path.rows, path.cols], 1) + path.half_heights_px[:, None] * path.normals
+    for i in range(len(path.rows) - 1):
+        if not (path.keep[i] and path.keep[i + 1]):
+            continue
+        quad = np.array([upper[i], upper[i + 1], lower[i + 1], lower[i]])
+        rr, cc = draw.polygon(quad[:, 0], quad[:, 1], shape)
+        mask[rr, cc] = True
+    return mask
+
+
+def _finish(candidate: _RibCandidate, start_j: int, spacing_mm, midline, options) -> RibPath:
+    path = _trace(candidate.problem, candidate.nxt, candidate.nxt_phase, start_j)
+    side, number = candidate.key
+    path.name = f"rib_{side}_{number}"
+    path.score = float(candidate.start_value[start_j])
+    window = max(1, int(options.height_smoothing) | 1)
+    path.half_heights_px = ndimage.median_filter(path.half_heights_px, size=window, mode="nearest")
+    path.keep = _trim(path, spacing_mm, midline, candidate.problem.side_sign, options)
+    return path
+
+
+def track_side(features, spacing_mm, seeds: dict, midline: float, options, lung_mask=None,
+               bands: dict | None = None) -> dict[str, RibPath]:
+    """Follow every seeded rib of one side (``seeds`` = ``{(side, n): (row, col)}``, one side);
+    ``bands`` ``{(side, n): (row, col)}`` are points on the ribs' posterior bands, if known."""
+    keys = sorted(seeds, key=lambda key: key[1])
+    bands = bands or {}
+    candidates = [_seed_candidate(features, spacing_mm, key, seeds[key], midline, lung_mask, options, bands.get(key))
+                  for key in keys]
+    if len(candidates) >= 3:
+        chosen = _ladder_medial_ends(candidates, spacing_mm, options)
+    else:
+        chosen = _chain_medial_ends(candidates, spacing_mm, options)
+    paths = {}
+    for candidate, start_j in zip(candidates, chosen):
+        path = _finish(candidate, start_j, spacing_mm, midline, options)
+        if options.recentre:
+            lateral_row = float(path.rows[_lateral_index(path, midline, candidate.problem.side_sign)])
+            again = _solve_rib(features, spacing_mm, candidate.key, candidate.seed, midline, lateral_row, options)
+            medial_row = float(path.rows[0])
+            target = np.argmin(np.abs(again.medial_rows() - medial_row))
+            window = np.abs(again.medial_rows() - medial_row) <= options.level_spacing_mm[0] / (2 * spacing_mm)
+            values = np.where(window & np.isfinite(again.start_value), again.start_value, -np.inf)
+            start_j = int(np.argmax(values)) if np.isfinite(values).any() else int(target)
+            if np.isfinite(again.start_value[start_j]):
+                path = _finish(again, start_j, spacing_mm, midline, options)
+        paths[path.name] = path
+    return paths
+
+
+def segment_ribs(pa: np.ndarray, spacing_mm: float, seeds: dict[str, tuple[float, float]],
+                 lung_mask: np.ndarray | None = None, options: RibSegmentationOptions | None = None,
+                 progress=None) -> dict[str, np.ndarray]:
+    """One mask per seeded rib: ``{'rib_left_3': bool mask of pa.shape, ...}``.
+
+    ``seeds`` ``{'L3': (row, col), 'R3': ...}`` are PA pixels inside the ribs (best on the
+    lateral arc, as a user clicks). ``lung_mask`` (optional, PA shape) helps to find the
+    midline. Bad seeds (bad label, outside the image, wrong side of the spine, two for
+    one rib) raise ``GeometryError`` naming the seed.
+    """
+    return segment_rib_paths(pa, spacing_mm, seeds, lung_mask, options, progress)[0]
+
+
+def segment_rib_paths(pa, spacing_mm, seeds, lung_mask=None, options=None, progress=None, midline_col=None):
+    """``segment_ribs`` with the rib centrelines (``RibPath``) and the midline column (px)."""
+    spacing = check_spacing(spacing_mm, "PA pixel spacing")[0]
+    options = options or RibSegmentationOptions()
+    report = progress or (lambda fraction, message: None)
+    pa = np.asarray(pa)
+    if pa.ndim != 2:
+        raise InputImageError(f"the PA image must be 2D, got shape {pa.shape}")
+    if lung_mask is not None and np.shape(lung_mask) != pa.shape:
+        raise MaskError(f"the lung mask is {np.shape(lung_mask)}, the PA image {pa.shape}")
+    report(0.05, "finding the midline")
+    midline = estimate_midline(pa, spacing, lung_mask) if midline_col is None else float(midline_col)
+    checked = check_seeds(seeds, pa.shape, midline)
+    report(0.15, "oriented edge filtering")
+    features = edge_features(pa, spacing, options)
+    lung = None if lung_mask is None else np.asarray(lung_mask, bool)
+    bands = {}
+    if options.use_posterior_bands and lung is not None and lung.any():
+        bands = {parse_seed_label(label): point for label, point in
+                 posterior_band_seeds(features["detail"], spacing, lung, midline).items()}
+    paths = {}
+    for index, side in enumerate(("left", "right")):
+        side_seeds = {key: point for key, point in checked.items() if key[0] == side}
+        if side_seeds:
+            report(0.2 + 0.4 * index, f"following the {side} ribs")
+            paths.update(track_side(features, spacing, side_seeds, midline, options, lung, bands))
+    report(0.95, "filling the ribs")
+    masks = {name: _fill(path, pa.shape) for name, path in paths.items()}
+    report(1.0, "ribs done")
+    return masks, paths, midline
+
+
+# --- seed proposal -----------------------------------------------------------------------------
+
+SEED_COLUMN_FRACTION = 0.5  # seeds on the posterior ribs, this share of the way from the midline to the lung's side
+MIN_PEAK_SHARE = 0.2  # a band this much less prominent than the clearest rib on the column is noise
+APEX_RIB = 3  # the rib whose posterior part crosses that column at the lung apex's height (reference CT)
+
+
+def _lung_mask_of(pa: np.ndarray, spacing_mm: float) -> np.ndarray:
+    from .lung_fields import segment_lung_fields
+    from .radiograph import PA, Radiograph
+
+    return segment_lung_fields(Radiograph(np.asarray(pa, np.float32), (spacing_mm, spacing_mm), PA)).mask
+
+
+def posterior_band_seeds(detail: np.ndarray, spacing_mm: float, lung: np.ndarray, midline: float) -> dict:
+    """Numbered points on the posterior ribs' bands: ``{'L4': (row, col), ...}`` (see ``propose_rib_seeds``)."""
+    from scipy import signal
+
+    detail = ndimage.gaussian_filter(detail, 2.5 / spacing_mm)
+    level = LEVEL_MM / spacing_mm
+    seeds = {}
+    columns = np.arange(lung.shape[1])
+    for sign, prefix in ((1, "L"), (-1, "R")):
+        half = lung & ((columns[None, :] - midline) * sign > 0)
+        if not half.any():
+            continue
+        apex = int(np.nonzero(half.any(axis=1))[0].min())
+        cols = np.nonzero(half.any(axis=0))[0]
+        lateral = cols.max() if sign > 0 else cols.min()
+        col = int(round(midline + SEED_COLUMN_FRACTION * (lateral - midline)))
+        rows = np.nonzero(half[:, col])[0]
+        if rows.size < level:
+            continue
+        profile = detail[rows.min():rows.max() + 1, col]
+        peaks, properties = signal.find_peaks(profile, distance=max(1, int(0.5 * level)), prominence=1e-6)
+        if not peaks.size:
+            continue
+        strong = properties["prominences"] >= MIN_PEAK_SHARE * properties["prominences"].max()  # not noise
+        best = {}
+        for peak, prominence in zip(peaks[strong], properties["prominences"][strong]):
+            row = rows.min() + int(peak)
+            number = APEX_RIB + int(round((row - apex) / level))
+            if 1 <= number <= NUMBER_OF_RIBS and (number not in best or prominence > best[number][1]):
+                best[number] = ((float(row), float(col)), prominence)
+        seeds.update({f"{prefix}{n}": point for n, (point, _) in sorted(best.items())})
+    return seeds
+
+
+def propose_rib_seeds(pa: np.ndarray, spacing_mm: float, lung_mask: np.ndarray | None = None,
+                      options: RibSegmentationOptions | None = None) -> dict[str, tuple[float, float]]:
+    """Proposed rib seeds ``{'L4': (row, col), ...}`` (PA pixels) for the user to correct.
+
+    In each lung field, the detail image's bright bands along the column ``SEED_COLUMN_FRACTION``
+    of the way from the midline to the lung's side are the posterior ribs; each band is
+    numbered by its height below the lung apex, one rib per ``LEVEL_MM``, starting from
+    ``APEX_RIB`` (learned from the one reference CT: check the numbers before segmenting).
+    """
+    spacing = check_spacing(spacing_mm, "PA pixel spacing")[0]
+    options = options or RibSegmentationOptions()
+    pa = np.asarray(pa)
+    if pa.ndim != 2:
+        raise InputImageError(f"the PA image must be 2D, got shape {pa.shape}")
+    lung = np.asarray(lung_mask, bool) if lung_mask is not None else _lung_mask_of(pa, spacing)
+    if lung.shape != pa.shape:
+        raise MaskError(f"the lung mask is {lung.shape}, the PA image {pa.shape}")
+    if not lung.any():
+        raise MaskError("the lung mask is empty: no lung field to propose rib seeds in")
+    midline = estimate_midline(pa, spacing, lung)
+    seeds = posterior_band_seeds(edge_features(pa, spacing, options)["detail"], spacing, lung, midline)
+    if not seeds:
+        raise MaskError("no rib found in the lung fields to propose a seed on")
+    return seeds
