@@ -1,0 +1,249 @@
+"""Tests of the 3D rib cage from half-torus templates (rib_cage.py).
+
+A synthetic rib cage (elliptical tubes descending from the spine to the front, radius 4 mm)
+is projected into PA rib masks and lateral border points; the reconstruction must come back
+within a few mm of the tubes' surfaces, as closed manifold meshes, with no NaN.
+"""
+
+import numpy as np
+import pytest
+
+from XrayRibLungReconLib.errors import GeometryError, MaskError
+from XrayRibLungReconLib.geometry import ImageFrame
+from XrayRibLungReconLib.lateral_borders import lateral_borders
+from XrayRibLungReconLib.rib_cage import (
+    STEP_NAMES,
+    RibCage,
+    RibCageOptions,
+    analyse_rib_mask,
+    make_template,
+    reconstruct_rib_cage,
+    rib_label,
+    tube_mesh,
+    write_ribs_vtp,
+)
+from XrayRibLungReconLib.ribs import measure_ribs
+
+SPACING = 1.5
+FRAME = ImageFrame(SPACING, (220, 240), (220, 200))
+TUBE_MM = 4.0
+RIBS = range(1, 9)
+
+
+def synthetic_rib_surface(side: str, number: int, samples: int = 400) -> np.ndarray:
+    """(N, 3) RAS points (mm) on one synthetic rib tube: a half ellipse (lateral semi-axis a,
+    depth semi-axis b) from the spine at the rear to 0.8 pi, descending 45 mm."""
+    a, b = 60.0 + 8.0 * number, 50.0 + 5.0 * number
+    t = np.linspace(0.0, 0.8 * np.pi, samples)[:, None]
+    phi = np.linspace(0.0, 2 * np.pi, 24, endpoint=False)[None, :]
+    sign = -1.0 if side == "left" else 1.0
+    centre_r, rear_a, top_s = -180.0 + sign * 6.0, -250.0, -25.0 - 20.0 * number
+    r = centre_r + sign * a * np.sin(t)
+    depth = rear_a + b * (1.0 - np.cos(t))
+    s = top_s - 70.0 * (t / np.pi) ** 2
+    radial = np.stack([sign * np.sin(t), -np.cos(t)], -1)[..., 0, :]  # (samples, 2) in (R, A)
+    ring_r = r + TUBE_MM * np.cos(phi) * radial[:, 0:1]
+    ring_a = depth + TUBE_MM * np.cos(phi) * radial[:, 1:2]
+    ring_s = s + TUBE_MM * np.sin(phi)
+    return np.stack([ring_r.ravel(), ring_a.ravel(), ring_s.ravel()], -1)
+
+
+def synthetic_case():
+    from scipy import ndimage
+
+    masks, surfaces, lateral = {}, {}, {}
+    for side in ("left", "right"):
+        for number in RIBS:
+            name = f"rib_{side}_{number}"
+            surface = synthetic_rib_surface(side, number)
+            surfaces[name] = surface
+            pixels = np.round(FRAME.ras_to_pa_pixel(surface)).astype(int)
+            mask = np.zeros(FRAME.pa_shape, bool)
+            mask[pixels[:, 0], pixels[:, 1]] = True
+            masks[name] = ndimage.binary_fill_holes(ndimage.binary_closing(mask, iterations=2))
+            lateral[name] = FRAME.ras_to_lateral_pixel(surface)
+    points = {}
+    for number in RIBS:
+        both = np.concatenate([lateral[f"rib_left_{number}"], lateral[f"rib_right_{number}"]])
+        rear, front = both[np.argmax(both[:, 1])], both[np.argmin(both[:, 1])]
+        points[f"P{number}"] = (float(rear[0]), float(rear[1]))
+        points[f"A{number}"] = (float(front[0]), float(front[1]))
+    return masks, surfaces, points
+
+
+@pytest.fixture(scope="module")
+def case():
+    masks, surfaces, points = synthetic_case()
+    measurements = measure_ribs(masks, SPACING)
+    borders = lateral_borders(points, FRAME.lateral_shape)
+    return masks, surfaces, measurements, borders
+
+
+@pytest.fixture(scope="module")
+def cage(case):
+    masks, _, measurements, borders = case
+    return reconstruct_rib_cage(masks, measurements, borders, FRAME)
+
+
+def _mean_distance(mesh, surface) -> float:
+    from XrayRibLungReconLib.scores import mesh_surface_points, surface_distance_scores
+
+    return surface_distance_scores(mesh_surface_points(mesh, 1.0), surface)["mean_surface_distance_mm"]
+
+
+def test_every_rib_is_reconstructed_near_its_tube(case, cage):
+    _, surfaces, _, _ = case
+    assert not cage.skipped
+    assert set(cage.meshes) == set(surfaces)
+    distances = {name: _mean_distance(cage.meshes[name], surfaces[name]) for name in surfaces}
+    assert np.mean(list(distances.values())) < 2.5, distances
+    assert max(distances.values()) < 4.0, distances
+
+
+def test_plain_method_variants_also_fit(case):
+    masks, surfaces, measurements, borders = case
+    for options in (RibCageOptions(sections="circular", depth_reference="border_at_height"),
+                    RibCageOptions(depth="lateral_slope")):
+        result = reconstruct_rib_cage(masks, measurements, borders, FRAME, options)
+        mean = np.mean([_mean_distance(result.meshes[n], surfaces[n]) for n in surfaces])
+        assert mean < 4.0, (options, mean)
+
+
+def test_meshes_are_closed_manifold_and_outward(cage):
+    from vtkmodules.vtkFiltersCore import vtkFeatureEdges
+
+    from XrayRibLungReconLib.rib_cage import _mesh_arrays, _signed_volume
+
+    for name, mesh in cage.meshes.items():
+        edges = vtkFeatureEdges()
+        edges.SetInputData(mesh)
+        edges.BoundaryEdgesOn()
+        edges.NonManifoldEdgesOn()
+        edges.FeatureEdgesOff()
+        edges.ManifoldEdgesOff()
+        edges.Update()
+        assert edges.GetOutput().GetNumberOfCells() == 0, name
+        points, triangles = _mesh_arrays(mesh)
+        assert np.all(np.isfinite(points)), name
+        assert _signed_volume(points, triangles) > 0, name
+        directed = {(int(a), int(b)) for tri in triangles for a, b in zip(tri, np.roll(tri, -1))}
+        assert len(directed) == 3 * len(triangles), f"{name}: inconsistent orientation"
+
+
+def test_interior_points_face_the_cage_centre(cage):
+    """The interior cluster (v = pi) lies on the inner side of each rib: nearer the template's centre."""
+    for name, template in cage.templates.items():
+        interior = cage.interior_points[name]
+        assert interior.shape == (len(template.t), 3)
+        middle = template.centres[:, :2].mean(0)
+        inner = np.linalg.norm(interior[:, :2] - middle, axis=1)
+        outer = np.linalg.norm(template.centres[:, :2] - middle, axis=1)
+        assert np.median(inner - outer) < 0, name
+    assert cage.all_interior_points().shape == (sum(len(t.t) for t in cage.templates.values()), 3)
+
+
+def test_diagnostics_and_merged_labels(cage, tmp_path):
+    for info in cage.diagnostics.values():
+        assert info["rings"] >= 3 and info["rings_dropped"] >= 1  # the tubes end at 0.8 pi
+        assert info["misfit_px"] < 1.0
+        assert info["steps"] == list(STEP_NAMES)
+    merged = cage.merged()
+    from vtkmodules.util.numpy_support import vtk_to_numpy
+
+    labels = set(vtk_to_numpy(merged.GetCellData().GetArray("rib")).tolist())
+    assert labels == {rib_label(s, n) for s in ("left", "right") for n in RIBS}
+    path = tmp_path / "ribs.vtp"
+    write_ribs_vtp(path, cage)
+    from vtkmodules.vtkIOXML import vtkXMLPolyDataReader
+
+    reader = vtkXMLPolyDataReader()
+    reader.SetFileName(str(path))
+    reader.Update()
+    assert reader.GetOutput().GetNumberOfCells() == merged.GetNumberOfCells()
+
+
+def test_pa_projection_matches_the_masks_after_step_4(case, cage):
+    from XrayRibLungReconLib.rib_cage import pa_dice
+
+    masks, _, measurements, borders = case
+    before = reconstruct_rib_cage(masks, measurements, borders, FRAME, RibCageOptions(steps=2))
+    for name, template in cage.templates.items():
+        assert pa_dice(template, masks[name], FRAME) > 0.8, name
+        assert pa_dice(before.templates[name], masks[name], FRAME) < pa_dice(template, masks[name], FRAME), name
+
+
+def test_each_step_can_be_shown_on_its_own(case):
+    masks, _, measurements, borders = case
+    previous = None
+    for steps in range(len(STEP_NAMES) + 1):
+        result = reconstruct_rib_cage(masks, measurements, borders, FRAME, RibCageOptions(steps=steps))
+        template = result.templates["rib_left_5"]
+        assert list(template.steps_done) == list(STEP_NAMES[:steps])
+        vertices = template.vertices()
+        assert np.all(np.isfinite(vertices))
+        if previous is not None and steps != 1:  # step 1 only drops rings
+            assert previous.shape != vertices.shape or not np.allclose(previous, vertices)
+        previous = vertices
+
+
+def test_template_is_the_half_torus_of_the_measurements(case):
+    masks, _, measurements, _ = case
+    rbar = measurements.rbar_px
+    for name in ("rib_left_4", "rib_right_4"):
+        m = measurements.ribs[name]
+        template = make_template(name, m, rbar, FRAME)
+        assert len(template.t) == int(np.ceil(rbar)) + 1  # u steps of pi / rbar
+        u = template.u
+        assert (u.min(), u.max()) == ((0.0, np.pi) if name.startswith("rib_left") else (np.pi, 2 * np.pi))
+        distance = np.linalg.norm(template.centres[:, :2] - template.centres[0, :2] - template.radial[0, :2]
+                                  / np.linalg.norm(template.radial[0]) * -template.rib_radius_mm, axis=1)
+        assert np.allclose(distance, template.rib_radius_mm)
+        assert np.allclose(np.linalg.norm(template.radial, axis=1), m.bone_radius_px * SPACING)
+        outline = analyse_rib_mask(masks[name], m, name)
+        assert outline.centreline.shape[1] == 2 and 0 < outline.outer_index < len(outline.centreline) - 1
+
+
+def test_bad_inputs_name_the_problem(case):
+    masks, _, measurements, borders = case
+    with pytest.raises(MaskError, match="rib_left_1: mask is 10 x 10 px"):
+        reconstruct_rib_cage({**masks, "rib_left_1": np.zeros((10, 10), bool)}, measurements, borders, FRAME)
+    with pytest.raises(MaskError, match="no rib masks"):
+        reconstruct_rib_cage({}, measurements, borders, FRAME)
+    with pytest.raises(GeometryError, match="'front'"):
+        reconstruct_rib_cage(masks, measurements, {"rear": borders["rear"]}, FRAME)
+    with pytest.raises(GeometryError, match="spacing|mm"):
+        reconstruct_rib_cage(masks, measurements, borders, ImageFrame(1.0, FRAME.pa_shape, FRAME.lateral_shape))
+    for bad in (dict(vertices_per_ring=7), dict(steps=6), dict(sections="square"), dict(depth="x"),
+                dict(rings_per_rbar=float("nan")), dict(depth_reference="y")):
+        with pytest.raises(GeometryError):
+            RibCageOptions(**bad)
+
+
+def test_unusable_rib_is_skipped_not_a_spike(case):
+    masks, _, measurements, borders = case
+    broken = dict(masks)
+    speck = np.zeros(FRAME.pa_shape, bool)
+    speck[5:8, 5:8] = True
+    broken["rib_left_8"] = speck  # too small to measure
+    split = masks["rib_right_3"].copy()
+    cols = np.nonzero(split.any(0))[0]
+    split[:, cols.min() + 10: cols.min() + 14] = False  # the lateral arc cut off from the posterior part
+    broken["rib_right_3"] = split
+    result = reconstruct_rib_cage(broken, measure_ribs(broken, SPACING), borders, FRAME)
+    assert "rib_left_8" in result.skipped and "rib_left_8" not in result.meshes
+    # the part connected to the lateral arc is modelled; the rest is reported, not bridged by a spike
+    assert result.diagnostics["rib_right_3"]["unreached_mask_fraction"] > 0.05
+    assert any("rib_right_3" in warning for warning in result.warnings)
+    for mesh in result.meshes.values():
+        from XrayRibLungReconLib.rib_cage import _mesh_arrays
+
+        assert np.all(np.isfinite(_mesh_arrays(mesh)[0]))
+
+
+def test_tube_mesh_of_a_straight_tube_is_closed():
+    rings = np.stack([np.stack([np.full(8, z), np.cos(np.linspace(0, 2 * np.pi, 8, endpoint=False)),
+                                np.sin(np.linspace(0, 2 * np.pi, 8, endpoint=False))], -1) for z in range(4)])
+    mesh = tube_mesh(rings)
+    assert mesh.GetNumberOfPoints() == 4 * 8 + 2
+    assert mesh.GetNumberOfCells() == 2 * 3 * 8 + 2 * 8
+    assert isinstance(RibCage({}, {}, {}, {}).all_interior_points(), np.ndarray)
