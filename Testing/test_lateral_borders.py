@@ -73,6 +73,13 @@ def test_bad_points_are_named(points, message):
         lateral_borders(points)
 
 
+def test_neighbouring_rear_points_at_one_height_are_merged():
+    points = {"P1": (10.0, 100.0), "P2": (30.0, 110.0), "P3": (29.5, 112.0), "P4": (60.0, 120.0), **FRONT}
+    rear = lateral_borders(points)["rear"]
+    assert rear.col_at(29.75) == pytest.approx(111.0, abs=0.01)
+    assert any(set(label.split("+")) == {"P2", "P3"} for label in rear.points_px)
+
+
 def test_a_point_outside_the_image_is_named():
     with pytest.raises(GeometryError, match="P4"):
         lateral_borders({**REAR, **FRONT}, shape=(120, 200))

@@ -19,6 +19,8 @@ from .errors import GeometryError
 from .geometry import ImageFrame
 
 MIN_REAR_POINTS = 3
+ORDER_TOLERANCE_PX = 2.0  # neighbouring ribs' rear points may tie or swap by this much (a rotated chest)
+MERGE_PX = (1.0, 5.0)  # points closer than this in (row, col) are one point (their mean)
 REAR_LABEL = re.compile(r"^P(\d+)$")
 FRONT_LABEL = re.compile(r"^A(\d*)(?:[-_.]\d+)?$")
 
@@ -60,7 +62,7 @@ def _check_rear_order(rear: dict) -> None:
     """Rear points of ribs 1, 2, 3... must descend the image (rows increase with the rib number)."""
     ordered = sorted(rear.items(), key=lambda item: int(REAR_LABEL.match(item[0]).group(1)))
     for (label_a, (row_a, _)), (label_b, (row_b, _)) in zip(ordered, ordered[1:]):
-        if row_b <= row_a:
+        if row_b < row_a - ORDER_TOLERANCE_PX:
             raise GeometryError(
                 f"lateral point {label_b} (row {row_b:.1f}) is not below {label_a} (row {row_a:.1f}): "
                 "rear border points must descend with the rib number"
@@ -74,18 +76,30 @@ def fit_border(points_px: dict, name: str) -> BorderCurve:
 
     if not points_px:
         raise GeometryError(f"no points on the {name} border")
-    ordered = sorted(points_px.items(), key=lambda item: item[1][0])
+    ordered = _merged(sorted(points_px.items(), key=lambda item: item[1][0]))
     rows = np.array([p[0] for _, p in ordered], float)
     cols = np.array([p[1] for _, p in ordered], float)
-    repeated = np.flatnonzero(np.diff(rows) <= 0)
-    if repeated.size:
-        a, b = ordered[repeated[0]][0], ordered[repeated[0] + 1][0]
-        raise GeometryError(f"lateral points {a} and {b} are on the same row: a border is one column per row")
     sampled_rows = np.arange(int(np.ceil(rows[0])), int(np.floor(rows[-1])) + 1, dtype=float)
     if len(rows) == 1:
         return BorderCurve(name, rows.copy(), cols.copy(), dict(ordered))
     spline = make_interp_spline(rows, cols, k=min(3, len(rows) - 1))
     return BorderCurve(name, sampled_rows, spline(sampled_rows), dict(ordered))
+
+
+def _merged(ordered: list) -> list:
+    """Row-sorted ``(label, (row, col))`` with points closer than ``MERGE_PX`` merged into their mean;
+    two points on one row far apart in column are an error (a border has one column per row)."""
+    merged = [ordered[0]]
+    for label, (row, col) in ordered[1:]:
+        last_label, (last_row, last_col) = merged[-1]
+        if row - last_row >= MERGE_PX[0]:
+            merged.append((label, (row, col)))
+        elif abs(col - last_col) <= MERGE_PX[1]:
+            merged[-1] = (f"{last_label}+{label}", ((row + last_row) / 2.0, (col + last_col) / 2.0))
+        else:
+            raise GeometryError(f"lateral points {last_label} and {label} are on the same row but "
+                                f"{abs(col - last_col):.0f} px apart: a border is one column per row")
+    return merged
 
 
 def lateral_borders(points_px: dict, shape=None) -> dict[str, BorderCurve]:
