@@ -87,3 +87,23 @@ def test_stages_need_their_inputs(placed_pair, mrml_scene):
         logic.fitLateralBorders(mrml_scene.AddNewNodeByClass("vtkMRMLMarkupsFiducialNode"), unplaced)
     with pytest.raises(XrayReconError, match="rib segmentation"):
         logic.measureRibs(None, pa)
+
+
+def test_rib_seeds_and_border_points_are_proposed_and_ribs_segmented(placed_pair, mrml_scene):
+    logic, pa, lateral, frame = placed_pair
+    lungs, _ = logic.segmentLungFields(pa)
+    seeds, proposed = logic.proposeRibSeeds(pa, lungs)
+    assert seeds.IsA("vtkMRMLMarkupsFiducialNode") and seeds.GetNumberOfControlPoints() == len(proposed) > 0
+    assert all(label[0] in "LR" for label in proposed)
+    clicked = read_points_csv(SAMPLE / "truth" / "rib_seeds.csv")
+    clicked = {label: point for label, point in clicked.items() if label in ("L5", "L6", "R5", "R6")}
+    ribs, masks = logic.segmentRibs(pa, mrml.pointsToMarkupsNode(clicked, frame, "PA", mrml_scene, "Seeds"), lungs)
+    names = {ribs.GetSegmentation().GetNthSegment(i).GetName()
+             for i in range(ribs.GetSegmentation().GetNumberOfSegments())}
+    assert names == {"rib_left_5", "rib_left_6", "rib_right_5", "rib_right_6"} == set(masks)
+    table, measurements = logic.measureRibs(ribs, pa)
+    points, proposed_points = logic.proposeLateralPoints(lateral, measurements)
+    assert any(label.startswith("P") for label in proposed_points)
+    assert any(label.startswith("A") for label in proposed_points)
+    rear, front, _ = logic.fitLateralBorders(points, lateral)
+    assert rear.GetNumberOfControlPoints() > 2 and front.GetNumberOfControlPoints() > 1

@@ -147,6 +147,19 @@ def _nan_median_filter(values: np.ndarray, window: int) -> np.ndarray:
     return out
 
 
+def propose_lateral_points_or_ladder(lateral: np.ndarray, spacing_mm: float, pa_rib_rows: dict | None = None,
+                                     warn=None) -> dict[str, tuple[float, float]]:
+    """``propose_lateral_points`` with the PA rib rows, or with the ladder of levels from the lung apex
+    when those rows give fewer than three rear points (``warn`` is told why)."""
+    if pa_rib_rows:
+        try:
+            return propose_lateral_points(lateral, spacing_mm, pa_rib_rows)
+        except GeometryError as exc:
+            if warn is not None:
+                warn(f"lateral border points from the PA rib rows failed ({exc}); proposed from the lung apex")
+    return propose_lateral_points(lateral, spacing_mm, None)
+
+
 def propose_lateral_points(lateral: np.ndarray, spacing_mm: float,
                            pa_rib_rows: dict | None = None) -> dict[str, tuple[float, float]]:
     """Proposed border points of the lateral image: ``{'P3': (row, col), ..., 'A1': ...}`` (px).

@@ -333,14 +333,15 @@ class XrayRibLungReconLogic(ScriptedLoadableModuleLogic):
     def proposeLateralPoints(self, lateralNode, ribMeasurements=None, pointsNode=None):
         """Rear (``P<n>``) and front (``A<n>``) border points proposed from the lateral image as a
         fiducial node the user corrects. Returns ``(pointsNode, points)``."""
-        from .lateral_border_points import propose_lateral_points
+        from .lateral_border_points import propose_lateral_points_or_ladder
 
         frame = self._frameOf(lateralNode, LATERAL)
         lateral = mrml.radiographFromVolumeNode(lateralNode, LATERAL)
         rows = None
         if ribMeasurements is not None:
             rows = {name: rib.outermost_px[0] for name, rib in ribMeasurements.ribs.items()}
-        points = propose_lateral_points(lateral.pixels, frame.spacing_mm, rows)
+        points = propose_lateral_points_or_ladder(lateral.pixels, frame.spacing_mm, rows,
+                                                  warn=lambda message: self._log(message, logging.WARNING))
         pointsNode = mrml.pointsToMarkupsNode(points, frame, LATERAL, lateralNode.GetScene(), "Lateral points",
                                               pointsNode)
         return pointsNode, points

@@ -221,10 +221,11 @@ def stage_lateral_borders(result: Reconstruction, inputs: ReconstructionInputs, 
         result.lateral_points = points_on_frame(inputs.lateral_points, original_lateral, result.frame, LATERAL)
         result.sources["lateral points"] = GIVEN
     else:
-        from .lateral_border_points import propose_lateral_points
+        from .lateral_border_points import propose_lateral_points_or_ladder
 
         rows = {name: rib.outermost_px[0] for name, rib in result.measurements.ribs.items()}
-        result.lateral_points = propose_lateral_points(result.lateral.pixels, result.frame.spacing_mm, rows)
+        result.lateral_points = propose_lateral_points_or_ladder(result.lateral.pixels, result.frame.spacing_mm,
+                                                                 rows, warn=result.warnings.append)
         result.sources["lateral points"] = AUTOMATIC
     result.borders = lateral_borders(result.lateral_points, result.frame.lateral_shape)
 
