@@ -127,7 +127,8 @@ def _figure(content: str, caption: str) -> str:
 # --- tables and plots -------------------------------------------------------------------------
 
 def _table(header, rows) -> str:
-    head = "".join(f"<th>{html.escape(str(h))}</th>" for h in header)
+    """An HTML table; ``header`` cells are trusted markup (ours), cells are already escaped."""
+    head = "".join(f"<th>{h}</th>" for h in header)
     body = "".join("<tr>" + "".join(f"<td>{c}</td>" for c in row) + "</tr>" for row in rows)
     return f"<table><tr>{head}</tr>{body}</table>"
 
@@ -167,10 +168,22 @@ def bar_plot(title: str, values: dict, target=None, higher_is_better=True, unit=
 # --- the page ----------------------------------------------------------------------------------
 
 def _measurement_rows(measurements) -> list:
+    """One row per rib number: S_r and R (mm) of the left and the right rib."""
+    from .ribs import parse_rib_name
+
     s = measurements.spacing_mm
-    return [[name, _fmt(rib.bone_radius_px * s), _fmt(rib.rib_radius_px * s),
-             f"{rib.outermost_px[0]}, {rib.outermost_px[1]}"] for name, rib in sorted(
-        measurements.ribs.items(), key=lambda item: (item[0].split("_")[1], int(item[0].split("_")[2])))]
+    by_number = {}
+    for name, rib in measurements.ribs.items():
+        side, number = parse_rib_name(name)
+        by_number.setdefault(number, {})[side] = rib
+    rows = []
+    for number in sorted(by_number):
+        row = [str(number)]
+        for side in ("left", "right"):
+            rib = by_number[number].get(side)
+            row += [_fmt(rib.bone_radius_px * s), _fmt(rib.rib_radius_px * s)] if rib else ["–", "–"]
+        rows.append(row)
+    return rows
 
 
 def _render_section(result) -> str:
@@ -179,7 +192,7 @@ def _render_section(result) -> str:
     try:
         from .render import render_models
 
-        images = render_models(ribs, lungs)
+        images = render_models(ribs, lungs, size=(260, 320))
     except Exception as exc:  # no OpenGL here: say so, keep the rest of the report
         return f'<p class="warn">The 3D views could not be rendered on this machine: {html.escape(str(exc))}</p>'
     figures = "".join(_figure(_img(png, name), name) for name, png in images.items())
@@ -222,9 +235,14 @@ def build_report(result, metrics: dict | None = None, title: str = "Rib cage and
     if result.rib_cage is not None or result.lungs is not None:
         sections.append("<h2>Rib cage and lungs in 3D</h2>" + _render_section(result))
     if result.measurements is not None:
+        skipped = "".join(f"<li>{html.escape(name)}: {html.escape(reason)}</li>"
+                          for name, reason in result.measurements.skipped.items())
         sections.append("<h2>Rib measurements</h2>" + _table(
-            ["rib", "S<sub>r</sub> bone radius (mm)", "R rib radius (mm)", "lateral-most pixel (row, col)"],
-            _measurement_rows(result.measurements)))
+            ["rib", "left S<sub>r</sub> (mm)", "left R (mm)", "right S<sub>r</sub> (mm)", "right R (mm)"],
+            _measurement_rows(result.measurements))
+            + "<p class=\"sub\">S<sub>r</sub>: bone radius (half the rib's height at its lateral-most point); "
+            "R: rib radius (from the posterior end near the spine to the lateral arc).</p>"
+            + (f"<p>Left out:</p><ul>{skipped}</ul>" if skipped else ""))
     if result.volume_clipped is not None:
         sections.append("<h2>Volume clipped to the lungs</h2>" + _figure(
             _img(volume_projections(result.volume_clipped), "clipped volume"),
