@@ -120,3 +120,10 @@ def test_lib_reload_order_puts_dependencies_first(entry_module):
     for before, after in (("errors", "geometry"), ("geometry", "radiograph"), ("radiograph", "mrml"),
                           ("mrml", "logic"), ("compat", "logic")):
         assert position[prefix + before] < position[prefix + after], (before, after, order)
+
+
+def test_the_slider_default_is_the_lung_stage_default(entry_module):
+    from XrayRibLungReconLib.lungs3d import LungOptions
+
+    assert entry_module.DEFAULT_REDUCTION == LungOptions().reduction
+    assert entry_module.XrayRibLungReconParameterNode.reduction == LungOptions().reduction

@@ -248,7 +248,7 @@ def stage_lungs(result: Reconstruction, progress):
     if result.options.reduction is not None:
         options.reduction = result.options.reduction
     if result.options.boolean_engine is not None:
-        options.boolean_engine = result.options.boolean_engine
+        options.engine = result.options.boolean_engine
     result.lungs = reconstruct_lungs(result.lung_mask, result.rib_cage.all_interior_points(), result.frame,
                                      borders=result.borders, pa_image=result.pa.pixels,
                                      lateral_image=result.lateral.pixels, options=options, progress=progress)
