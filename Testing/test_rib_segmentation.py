@@ -73,6 +73,17 @@ def test_segments_each_seeded_rib(phantom):
         assert dice(mask, truth[name]) > 0.6, name
 
 
+def test_ribs_of_a_side_are_fitted_in_order(phantom):
+    """Joint fit: consecutive ribs' posterior parts lie one rib level apart, none shares a band."""
+    image, truth, lung = phantom
+    masks = segment_ribs(image, SPACING, lateral_seeds(truth), lung_mask=lung)
+    for side, sign in (("left", 1), ("right", -1)):
+        col = int(MIDLINE + sign * 25)  # on the posterior parts, medial of the lateral arcs
+        rows = [np.nonzero(masks[f"rib_{side}_{n}"][:, col])[0] for n in (2, 3, 4, 5)]
+        tops = [r.min() for r in rows]  # the posterior part is each rib's upper-most band here
+        assert np.all(np.abs(np.diff(tops) - LEVEL) <= 3), (side, tops)
+
+
 def test_jittered_seeds_and_no_lung_mask(phantom):
     image, truth, _ = phantom
     rng = np.random.default_rng(1)

@@ -20,11 +20,17 @@ around its lateral arc by its two nearly parallel edges:
    ``seed_tolerance_mm`` of the seed, and may only start falling in the lateral arc's
    sector. Steps are limited in slope and penalised by it. A seed well inside the lung
    (on the posterior part) gets centres tried down to two rib levels below it.
-3. **Ribs of one side together**: the medial ends of consecutive ribs lie at consecutive
-   vertebral levels. With three or more seeds on a side, the medial ends are placed on a
-   ladder ``top + (n - 1) * level`` (each within ``level_tolerance``) that maximises the
-   ribs' summed scores; with two, a chain keeps them ``level_spacing_mm`` apart; a single
-   seed uses only its ratio of drop to lateral reach (``drop_ratio``).
+3. **Ribs of one side together** (``joint_fit``): the ribs of a side are an ordered family.
+   Every rib's polar problem gives one best path per medial-end radius; the paths of all the
+   side's ribs are chosen together by dynamic programming over the ribs in order, so that
+   along the posterior part (out to ``joint_compare_share`` of the reach) rib ``n + 1`` lies
+   below rib ``n`` by at least ``joint_spacing_mm[0]`` (less for the crowded ribs 1-4,
+   ``joint_upper_spacing_mm``; rib 1 may overlap rib 2) and at most ``joint_spacing_mm[1]``
+   per rib number: no two ribs share a band and no band is skipped. The choice is among all
+   of a seed's variants (the path through its numbered posterior band, step 4, and the free
+   one; for a posterior seed every centre tried), so a wrongly numbered band is overruled by
+   the neighbours. A single seed uses only its ratio of drop to lateral reach (``drop_ratio``).
+   (``joint_fit=False``: the former ladder of vertebral levels for the medial ends.)
 4. **Posterior bands** (with a lung mask): the bright bands crossing the lung field half
    way out are posterior ribs, numbered from the lung apex (``posterior_band_seeds``). A
    seed on the lateral arc, where the arcs of neighbouring ribs overlap, is also made to
@@ -84,6 +90,10 @@ class RibSegmentationOptions:
     posterior_search_levels: float = 2.0  # how far below a posterior seed the lateral arc is sought
     use_posterior_bands: bool = True  # with a lung mask, also pass through the rib's numbered posterior band
     band_score_loss: float = 0.15  # unless that lowers the path's score by more than this share
+    joint_fit: bool = True  # choose the paths of one side's ribs together (ordered, non-overlapping)
+    joint_spacing_mm: tuple = (18.0, 45.0)  # vertical distance between consecutive ribs' posterior parts
+    joint_upper_spacing_mm: tuple = (-30.0, 2.0, 8.0, 12.0)  # its least value below ribs 1-4 (they crowd)
+    joint_compare_share: float = 0.7  # compared out to this share of the shorter rib's lateral reach
 
 
 @dataclass
@@ -390,6 +400,35 @@ def _seed_candidate(features, spacing_mm, key, seed, midline, lung_mask, options
     return best
 
 
+def _seed_variants(features, spacing_mm, key, seed, midline, lung_mask, options, band_point=None):
+    """All the polar problems ``_seed_candidate`` weighs for one seed, with a handicap each (score
+    units), for the joint fit to choose among: a lateral-arc seed with a numbered band gives the path
+    through the band and the free one, handicapped by ``band_score_loss`` of its best score (so
+    alone the band wins unless it costs more); a posterior seed gives every centre tried."""
+    sign = 1 if key[0] == "left" else -1
+    if lung_mask is None:
+        return [(_solve_rib(features, spacing_mm, key, seed, midline, seed[0], options), 0.0)]
+    half = lung_mask & ((np.arange(lung_mask.shape[1])[None, :] - midline) * sign > 0)
+    band = max(1, int(round(5.0 / spacing_mm)))
+    row = int(round(seed[0]))
+    cols = np.nonzero(half[max(0, row - band):row + band + 1].any(axis=0))[0]
+    all_cols = np.nonzero(half.any(axis=0))[0]
+    if cols.size == 0 or all_cols.size == 0:
+        return [(_solve_rib(features, spacing_mm, key, seed, midline, seed[0], options), 0.0)]
+    edge_reach = (cols.max() - midline) if sign > 0 else (midline - cols.min())
+    lateral_reach = (all_cols.max() - midline) if sign > 0 else (midline - all_cols.min())
+    if abs(seed[1] - midline) >= options.lateral_arc_share * edge_reach:
+        alone = _solve_rib(features, spacing_mm, key, seed, midline, seed[0], options)
+        if band_point is None or band_point[0] >= seed[0]:
+            return [(alone, 0.0)]
+        banded = _solve_rib(features, spacing_mm, key, seed, midline, seed[0], options, band_point=band_point)
+        return [(banded, 0.0), (alone, options.band_score_loss * float(np.max(alone.start_value)))]
+    level = LEVEL_MM / spacing_mm
+    return [(_solve_rib(features, spacing_mm, key, seed, midline, seed[0] + 0.5 * k * level, options,
+                        lateral_reach_px=lateral_reach), 0.0)
+            for k in range(int(2 * options.posterior_search_levels) + 1)]
+
+
 def _chain_medial_ends(candidates: list[_RibCandidate], spacing_mm: float, options) -> list[int]:
     """Pick each rib's start radius so consecutive ribs' medial ends are a vertebral level apart
     (``level_spacing_mm`` per rib number) and the summed path scores are best."""
@@ -456,6 +495,105 @@ def _ladder_medial_ends(candidates: list[_RibCandidate], spacing_mm: float, opti
     return [int(np.argmin(np.abs(c.medial_rows() - row))) for c, row in zip(candidates, best)]
 
 
+def _trace_all(problem: _PolarProblem, nxt, nxt_phase) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The best path from every start radius at once: rows, cols (J, K) px and phase (J, K)."""
+    n_angles, n_radii = len(problem.phis), len(problem.radii)
+    js = np.zeros((n_radii, n_angles), np.int64)
+    phases = np.zeros((n_radii, n_angles), np.int8)
+    js[:, 0] = np.arange(n_radii)
+    for k in range(n_angles - 1):
+        j, phase = js[:, k], phases[:, k]
+        js[:, k + 1] = nxt[k, phase, j]
+        phases[:, k + 1] = nxt_phase[k, phase, j]
+    rows, cols = problem.point(np.arange(n_angles)[None, :], js)
+    return rows, cols, phases
+
+
+def _posterior_rows(candidate: _RibCandidate, columns: np.ndarray) -> np.ndarray:
+    """Row (px) of the posterior part (radius rising) of the path from every start radius at each of
+    ``columns`` (px); NaN where that path's posterior part does not reach the column. (J, C)."""
+    rows, cols, phases = _trace_all(candidate.problem, candidate.nxt, candidate.nxt_phase)
+    sign = candidate.problem.side_sign
+    out = np.full((rows.shape[0], len(columns)), np.nan)
+    for j in range(rows.shape[0]):
+        if not np.isfinite(candidate.start_value[j]):
+            continue
+        reach = sign * (cols[j] - candidate.problem.centre[1])
+        # the posterior part: radius rising, up to the lateral-most point, where it still runs outward
+        end = int(np.argmax(np.where(phases[j] == 0, reach, -np.inf))) + 1
+        reach, r = reach[:end], rows[j][:end]
+        outward = reach >= np.maximum.accumulate(reach)
+        reach, r = reach[outward], r[outward]
+        wanted = sign * (columns - candidate.problem.centre[1])
+        inside = (wanted >= reach[0]) & (wanted <= reach[-1])
+        out[j, inside] = np.interp(wanted[inside], reach, r)
+    return out
+
+
+def _min_rib_spacing_mm(number: int, options) -> float:
+    """Least vertical distance (mm) between the posterior parts of ribs ``number`` and ``number + 1``:
+    the upper ribs crowd (rib 1, short and curled about the apex, overlaps rib 2), lower down it is
+    ``joint_spacing_mm[0]``."""
+    crowded = options.joint_upper_spacing_mm
+    return crowded[number - 1] if number <= len(crowded) else options.joint_spacing_mm[0]
+
+
+def _pair_separation(above: _RibCandidate, below: _RibCandidate, profiles, columns, centre_col, spacing_mm,
+                     options) -> np.ndarray:
+    """For every pair of start radii (J_below, J_above): whether the two posterior parts (rows per
+    column, ``profiles``) keep the allowed vertical distance (``_min_rib_spacing_mm`` per rib number
+    .. ``joint_spacing_mm[1]`` per number), compared out to ``joint_compare_share`` of the shorter
+    rib's reach."""
+    gap = below.key[1] - above.key[1]
+    limit = options.joint_compare_share * min(abs(above.seed[1] - centre_col), abs(below.seed[1] - centre_col))
+    use = np.abs(columns - centre_col) <= limit
+    with np.errstate(invalid="ignore"):
+        separation = profiles[1][:, None, use] - profiles[0][None, :, use]  # (J_below, J_above, C)
+        both = np.isfinite(separation)
+        enough = both.sum(axis=2) >= 3
+        lowest = np.where(both, separation, np.inf).min(axis=2)
+        highest = np.where(both, separation, -np.inf).max(axis=2)
+    lo = sum(_min_rib_spacing_mm(n, options) for n in range(above.key[1], below.key[1])) / spacing_mm
+    return enough & (lowest >= lo) & (highest <= gap * options.joint_spacing_mm[1] / spacing_mm)
+
+
+def _joint_medial_ends(variants: list[list[tuple[_RibCandidate, float]]], spacing_mm: float,
+                       options) -> list[tuple[_RibCandidate, int]]:
+    """Pick every rib's path of one side together (dynamic programming over the ribs in order),
+    among all its variants (``_seed_variants``: polar problem and handicap) and start radii:
+    along the posterior part rib ``n + g`` lies below rib ``n`` by an allowed distance
+    (``_pair_separation``: no two ribs share a band, no band is skipped), maximising the summed
+    path scores less handicaps. A rib with no path compatible with its upper neighbour restarts
+    the chain at a cost of ``10 * missing_rib_penalty``. Returns (candidate, start index) per rib."""
+    first = variants[0][0][0]
+    sign, centre_col = first.problem.side_sign, first.problem.centre[1]
+    reach = max(abs(v[0][0].seed[1] - centre_col) for v in variants)
+    columns = centre_col + sign * np.arange(0.0, 1.2 * reach, 2.0 / spacing_mm)
+    profiles, own, owners = [], [], []
+    for rib in variants:
+        profiles.append(np.concatenate([_posterior_rows(c, columns) for c, _ in rib]))
+        own.append(np.concatenate([np.where(np.isfinite(c.start_value), c.start_value - handicap, -1e9)
+                                   for c, handicap in rib]))
+        owners.append([(c, j) for c, _ in rib for j in range(len(c.start_value))])
+    keyed = [rib[0][0] for rib in variants]
+    total, pointers = [own[0]], []
+    for i in range(1, len(variants)):
+        allowed = _pair_separation(keyed[i - 1], keyed[i], profiles[i - 1:i + 1], columns, centre_col, spacing_mm,
+                                   options)
+        combined = np.where(allowed, total[-1][None, :], -np.inf)
+        best_prev = np.argmax(combined, axis=1)
+        best_value = combined[np.arange(len(best_prev)), best_prev]
+        fallback = ~np.isfinite(best_value)
+        best_prev[fallback] = int(np.argmax(total[-1]))
+        best_value[fallback] = total[-1].max() - 10 * options.missing_rib_penalty
+        total.append(own[i] + best_value)
+        pointers.append(best_prev)
+    chosen = [int(np.argmax(total[-1]))]
+    for pointer in reversed(pointers):
+        chosen.append(int(pointer[chosen[-1]]))
+    return [owner[index] for owner, index in zip(owners, chosen[::-1])]
+
+
 def _lateral_index(path: RibPath, midline: float, sign: int) -> int:
     return int(np.argmax((path.cols - midline) * sign))
 
@@ -510,12 +648,16 @@ def track_side(features, spacing_mm, seeds: dict, midline: float, options, lung_
     ``bands`` ``{(side, n): (row, col)}`` are points on the ribs' posterior bands, if known."""
     keys = sorted(seeds, key=lambda key: key[1])
     bands = bands or {}
-    candidates = [_seed_candidate(features, spacing_mm, key, seeds[key], midline, lung_mask, options, bands.get(key))
-                  for key in keys]
-    if len(candidates) >= 3:
-        chosen = _ladder_medial_ends(candidates, spacing_mm, options)
+    if options.joint_fit and len(keys) >= 2:
+        variants = [_seed_variants(features, spacing_mm, key, seeds[key], midline, lung_mask, options, bands.get(key))
+                    for key in keys]
+        picked = _joint_medial_ends(variants, spacing_mm, options)
+        candidates, chosen = [c for c, _ in picked], [j for _, j in picked]
     else:
-        chosen = _chain_medial_ends(candidates, spacing_mm, options)
+        candidates = [_seed_candidate(features, spacing_mm, key, seeds[key], midline, lung_mask, options,
+                                      bands.get(key)) for key in keys]
+        pick = _ladder_medial_ends if len(candidates) >= 3 else _chain_medial_ends
+        chosen = pick(candidates, spacing_mm, options)
     paths = {}
     for candidate, start_j in zip(candidates, chosen):
         path = _finish(candidate, start_j, spacing_mm, midline, options)
