@@ -1,0 +1,228 @@
+"""Benchmark of the 3D lungs (method.md section 5): per case, per input and per stage.
+
+    OMP_NUM_THREADS=1 python Testing/benchmarks/benchmark_lungs3d.py [--quick]
+
+Cases are simulated radiographs of the reference CT (spacing mm, rotation deg, noise).
+Inputs per case:
+
+- ``plain/silhouette``: the paper's construction from the true PA lung silhouette
+  (``lung_mask_pa_any``, any lung on the ray) -- the issue's reference figure;
+- ``plain/field``: the paper's construction from the true PA lung field (``lung_mask_pa``,
+  what a radiologist draws: stops at the heart and the diaphragm);
+- ``support/field``: beyond the paper, convex fields inside the cage;
+- ``support/field+lat``: the same with the true lateral lung field (``lung_mask_lateral``);
+- ``plain/field+lat``: the paper's construction cut by the lateral field as well;
+- ``e2e/...``: end to end from the images: lung fields by ``segment_lung_fields``, ribs by
+  ``segment_ribs`` from the simulated user's seeds, lateral borders from the simulated clicks.
+
+Rib-cage interior points: the real rib stage (``rib_cage.reconstruct_rib_cage`` from the true
+rib masks, their measurements and the true lateral border points); ``stand-in`` rows use the
+voxels of the true 3D ribs instead (a dev stand-in: the hull of the true ribs).
+
+Scores per stage (intersection = the paper's Boolean result, final = refined output):
+Dice and Jaccard with the CT's lungs (both lungs, mean of left/right), mean and 95 %
+surface distance (mm), volume error (%). Then: the Boolean engines (manifold3d vs VTK:
+time, success, watertight result, Dice), the refinement reduction sweep that sets the
+default (the reduction with the best mean Dice over all cases and support inputs), and the
+slider update time (decimation + Loop subdivision, both lungs, median of 15).
+"""
+
+import argparse
+import faulthandler
+import multiprocessing
+import statistics
+import time
+
+import numpy as np
+
+from XrayRibLungReconLib import lungs3d
+from XrayRibLungReconLib.geometry import volume_index_to_ras
+from XrayRibLungReconLib.lateral_borders import lateral_borders
+from XrayRibLungReconLib.lung_fields import segment_lung_fields
+from XrayRibLungReconLib.reference_ct import fetch_reference_ct
+from XrayRibLungReconLib.rib_cage import reconstruct_rib_cage
+from XrayRibLungReconLib.ribs import measure_ribs
+from XrayRibLungReconLib.scores import volume_scores
+from XrayRibLungReconLib.simulation import SimulationSettings, load_ct, simulate
+
+CASES = [(1.0, 0.0, 0.0), (1.4, 5.0, 0.02), (0.7, -5.0, 0.0)]
+QUICK = [(1.0, 0.0, 0.0)]
+REDUCTIONS = (0.0, 0.5, 0.7, 0.8, 0.9, 0.95)
+DICE_TOLERANCE = 0.001  # the default is the largest reduction within this of the best mean Dice (smoother)
+
+
+def lung_scores(meshes: dict, sim) -> dict:
+    """Both lungs against the truth: mean Dice/Jaccard/distances of the two sides, total volume error."""
+    v = sim.meta["labels_3d"]["voxel_mm"]
+    per = [volume_scores(meshes[side], sim.lungs_3d, v, label=lungs3d.LUNG_LABELS[side]) for side in lungs3d.SIDES]
+    pred = sum(s["pred_volume_ml"] for s in per)
+    truth = sum(s["truth_volume_ml"] for s in per)
+    return {"dice": np.mean([s["dice"] for s in per]), "jaccard": np.mean([s["jaccard"] for s in per]),
+            "msd": np.mean([s["mean_surface_distance_mm"] for s in per]),
+            "hd95": np.mean([s["hausdorff95_mm"] for s in per]), "vol_err": 100.0 * (pred / truth - 1.0)}
+
+
+def row(case, inputs, stage, scores, seconds="") -> str:
+    return (f"{case:>16} {inputs:>24} {stage:>12} {scores['dice']:6.3f} {scores['jaccard']:6.3f} "
+            f"{scores['msd']:6.1f} {scores['hd95']:6.1f} {scores['vol_err']:+7.1f} {seconds:>8}")
+
+
+def stand_in_points(sim, count: int = 6000) -> np.ndarray:
+    """DEV STAND-IN: voxel centres (RAS mm) of the true 3D ribs, a random subset."""
+    index = np.argwhere(sim.ribs_3d > 0)
+    rng = np.random.default_rng(0)
+    index = index[rng.choice(len(index), min(count, len(index)), replace=False)]
+    return volume_index_to_ras(index.astype(float), sim.meta["labels_3d"]["voxel_mm"])
+
+
+def rib_stage_points(sim, rib_masks) -> np.ndarray:
+    measurements = measure_ribs(rib_masks, sim.frame.spacing_mm)
+    cage = reconstruct_rib_cage(rib_masks, measurements, lateral_borders(sim.lateral_points), sim.frame)
+    return cage.all_interior_points()
+
+
+def end_to_end_inputs(sim):
+    """Lung fields and rib masks segmented from the simulated PA image (seeds as a user clicks them)."""
+    from XrayRibLungReconLib.rib_segmentation import segment_ribs
+
+    fields = segment_lung_fields(sim.pa)
+    ribs = segment_ribs(sim.pa.pixels, sim.frame.spacing_mm, sim.rib_seeds, lung_mask=fields.mask)
+    return fields.mask, ribs
+
+
+def _one_engine(sim, points, engine, queue) -> None:
+    """Both lungs by one Boolean engine; puts (seconds, ok, watertight, dice, failures) on the queue."""
+    fields = lungs3d.split_lung_mask(sim.truth_masks["lung_mask_pa"], sim.frame)
+    hull = lungs3d.cage_hull(points)
+    a_range = (points[:, 1].min() - 5.0, points[:, 1].max() + 5.0)
+    step = 3.0 / sim.frame.spacing_mm
+    meshes, seconds, failures, closed = {}, 0.0, [], 0
+    for side in lungs3d.SIDES:
+        extrusion = lungs3d.extrude_contour(lungs3d.field_contour_px(fields[side], step), sim.frame, a_range)
+        start = time.perf_counter()
+        try:
+            meshes[side] = lungs3d.boolean_intersection(extrusion, hull, engine)
+            closed += lungs3d.is_watertight(meshes[side])
+        except lungs3d.GeometryError as exc:
+            failures.append(f"{side}: {exc}")
+        seconds += time.perf_counter() - start
+    dice = lung_scores(meshes, sim)["dice"] if len(meshes) == 2 else float("nan")
+    queue.put((seconds, len(meshes), closed, dice, failures))
+
+
+def engine_rows(sim, points, case) -> list[str]:
+    """Both Boolean engines on the plain construction's inputs, each in a child process (VTK's filter
+    can crash: a crash counts as a failure of both lungs)."""
+    context = multiprocessing.get_context("fork")
+    out = []
+    for engine in lungs3d.ENGINES:
+        queue = context.Queue()
+        child = context.Process(target=_one_engine, args=(sim, points, engine, queue))
+        child.start()
+        child.join(300)
+        if child.is_alive():
+            child.kill()
+        if queue.empty():
+            out.append(f"{case:>16} {engine:>9} CRASHED (exit code {child.exitcode}): ok 0/2")
+            continue
+        seconds, ok, closed, dice, failures = queue.get()
+        out.append(f"{case:>16} {engine:>9} {seconds * 1000:9.1f} ms  ok {ok}/2  watertight {closed}/2  "
+                   f"dice {dice:.3f}  {'; '.join(failures)[:120]}")
+    return out
+
+
+class Printing(list):
+    """A list of lines that prints each line as it is added."""
+
+    def append(self, line):
+        print(line, flush=True)
+        super().append(line)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="one case")
+    args = parser.parse_args()
+    faulthandler.enable()  # VTK's Boolean filter can crash: say where
+    reference = fetch_reference_ct()
+    ct = load_ct(reference.ct_path, reference.labels_path, reference.label_names())
+    options = lungs3d.LungOptions()
+    print(f"defaults: method {options.method}, engine {options.engine}, reduction {options.reduction}, "
+          f"subdivisions {options.subdivisions}, voxel {options.voxel_mm} mm, manifold3d "
+          f"{'yes' if lungs3d.manifold3d is not None else 'NO'}")
+    header = (f"{'case':>16} {'inputs':>24} {'stage':>12} {'dice':>6} {'jacc':>6} {'msd':>6} {'hd95':>6} "
+              f"{'vol%':>7} {'time s':>8}")
+    print(header, flush=True)
+    results, engines, sweep, slider = Printing(), [], {r: [] for r in REDUCTIONS}, []
+    for spacing, rotation, noise in QUICK if args.quick else CASES:
+        case = f"{spacing:g}mm {rotation:+g}deg n{noise:g}"
+        sim = simulate(ct, SimulationSettings(spacing_mm=spacing, rotation_deg=rotation, noise=noise))
+        masks = sim.truth_masks
+        start = time.perf_counter()
+        points = rib_stage_points(sim, sim.rib_masks)
+        rib_seconds = time.perf_counter() - start
+        runs = [("plain/silhouette", masks["lung_mask_pa_any"], None, "plain", points),
+                ("plain/field", masks["lung_mask_pa"], None, "plain", points),
+                ("plain/field+lat", masks["lung_mask_pa"], masks["lung_mask_lateral"], "plain", points),
+                ("support/field", masks["lung_mask_pa"], None, "support", points),
+                ("support/field+lat", masks["lung_mask_pa"], masks["lung_mask_lateral"], "support", points)]
+        if not results:  # the dev stand-in, first case only
+            runs += [("stand-in plain/field", masks["lung_mask_pa"], None, "plain", stand_in_points(sim)),
+                     ("stand-in support/f+lat", masks["lung_mask_pa"], masks["lung_mask_lateral"], "support",
+                      stand_in_points(sim))]
+        try:
+            e2e_mask, e2e_ribs = end_to_end_inputs(sim)
+            runs.append(("e2e support/field", e2e_mask, None, "support", rib_stage_points(sim, e2e_ribs)))
+            runs.append(("e2e plain/field", e2e_mask, None, "plain", runs[-1][4]))
+        except Exception as exc:  # report, keep benchmarking
+            results.append(f"{case:>16} end to end failed: {type(exc).__name__}: {exc}")
+        results.append(f"{case:>16} rib stage (interior points from true rib masks): {len(points)} points, "
+                       f"{rib_seconds:.2f} s")
+        for inputs, pa_mask, lat_mask, method, pts in runs:
+            try:
+                models = lungs3d.reconstruct_lungs(pa_mask, pts, sim.frame, options=lungs3d.LungOptions(method=method),
+                                                   lateral_lung_mask=lat_mask)
+            except lungs3d.GeometryError as exc:
+                results.append(f"{case:>16} {inputs:>24} FAILED: {exc}")
+                continue
+            timing = models.timings_s
+            if method == "plain":  # the support runs share this stage with the plain ones
+                results.append(row(case, inputs, "intersection", lung_scores(models.stages["intersection"], sim),
+                                   f"{timing['intersection']:.2f}"))
+            if method == "support":
+                results.append(row(case, inputs, "support", lung_scores(models.stages["support"], sim),
+                                   f"{timing['support']:.2f}"))
+            results.append(row(case, inputs, "final", lung_scores(models.meshes, sim), f"{timing['total']:.2f}"))
+            if models.warnings:
+                results.append(f"{'':>16} warnings: {'; '.join(models.warnings)}")
+            if method == "support" and not inputs.startswith(("stand-in", "e2e")):
+                raw = models.stages["support"]
+                refiners = {side: lungs3d.LungRefiner(raw[side], options.subdivisions) for side in lungs3d.SIDES}
+                for reduction in REDUCTIONS:
+                    meshes = {side: r.refine(reduction) for side, r in refiners.items()}
+                    sweep[reduction].append(lung_scores(meshes, sim)["dice"])
+                times = []
+                for _ in range(15):
+                    start = time.perf_counter()
+                    for refiner in refiners.values():
+                        refiner.refine(options.reduction)
+                    times.append(time.perf_counter() - start)
+                slider.append(statistics.median(times))
+        engines.extend(engine_rows(sim, points, case))
+
+    print("\nBoolean engines (plain construction, true PA field, real rib stage), both lungs:")
+    print("\n".join(engines))
+    print("\nReduction sweep (support inputs, real rib stage): mean Dice over cases")
+    for reduction, values in sweep.items():
+        print(f"  reduction {reduction:4.2f}: dice {np.mean(values):.4f} (n={len(values)})")
+    best = max(sweep, key=lambda r: np.mean(sweep[r]))
+    chosen = max(r for r in sweep if np.mean(sweep[r]) >= np.mean(sweep[best]) - DICE_TOLERANCE)
+    print(f"  best reduction {best:.2f}; largest within {DICE_TOLERANCE} Dice of it: {chosen:.2f} "
+          f"(default in LungOptions: {options.reduction})")
+    print(f"\nslider update (decimation + Loop, both lungs, reduction {options.reduction}): median "
+          f"{1000 * statistics.median(slider):.1f} ms over cases (per case: "
+          f"{', '.join(f'{1000 * s:.1f}' for s in slider)} ms)")
+
+
+if __name__ == "__main__":
+    main()

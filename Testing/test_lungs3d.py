@@ -1,0 +1,193 @@
+"""Tests of the 3D lungs (lungs3d): extrusion, hull, Booleans, refinement, the whole stage, bad input."""
+
+import numpy as np
+import pytest
+from vtkmodules.util.numpy_support import vtk_to_numpy
+
+from XrayRibLungReconLib import lungs3d
+from XrayRibLungReconLib.errors import GeometryError, MaskError
+from XrayRibLungReconLib.geometry import ImageFrame
+
+S = 2.0  # mm per pixel of the synthetic frame
+FRAME = ImageFrame(S, (100, 120), (100, 100))
+
+
+def box_points(lo, hi, per_axis=4):
+    """Points (RAS mm) on the surface grid of an axis-aligned box."""
+    axes = [np.linspace(a, b, per_axis) for a, b in zip(lo, hi)]
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    on_face = np.any(np.isclose(grid, lo) | np.isclose(grid, hi), axis=1)
+    return grid[on_face]
+
+
+def box_mesh(lo, hi):
+    return lungs3d.cage_hull(box_points(lo, hi, 2))
+
+
+def disk_mask(shape, centre, radius):
+    rows, cols = np.mgrid[: shape[0], : shape[1]]
+    return (rows - centre[0]) ** 2 + (cols - centre[1]) ** 2 <= radius**2
+
+
+def two_lung_mask():
+    """PA mask: the patient's right lung on the image's left half, the left lung on the right half."""
+    return disk_mask(FRAME.pa_shape, (50, 35), 15) | disk_mask(FRAME.pa_shape, (50, 85), 15)
+
+
+def cage_points():
+    """A box-shaped rib cage (RAS mm) around both disks: R -230..-10, A -180..-20, S -170..-30."""
+    return box_points((-230.0, -180.0, -170.0), (-10.0, -20.0, -30.0), 5)
+
+
+# --- pieces ------------------------------------------------------------------------------
+
+def test_extrusion_is_a_closed_prism_of_the_field_area_times_depth():
+    contour = lungs3d.field_contour_px(disk_mask(FRAME.pa_shape, (50, 35), 15), 1.0)
+    prism = lungs3d.extrude_contour(contour, FRAME, (-150.0, -50.0))
+    assert lungs3d.is_watertight(prism)
+    area_mm2 = np.pi * (15 * S) ** 2
+    assert lungs3d.mesh_volume_ml(prism) == pytest.approx(area_mm2 * 100.0 / 1000.0, rel=0.03)
+
+
+def test_hull_is_closed_and_holds_the_box_volume():
+    hull = lungs3d.cage_hull(cage_points())  # many coplanar points: Delaunay slivers
+    assert lungs3d.is_consistently_oriented(hull)
+    assert lungs3d.mesh_volume_ml(hull) == pytest.approx(220 * 160 * 140 / 1000.0, rel=1e-3)
+
+
+@pytest.mark.parametrize("engine", ["manifold", "vtk"])
+def test_boolean_intersection_of_two_boxes(engine):
+    if engine == "manifold" and lungs3d.manifold3d is None:
+        pytest.skip("manifold3d not installed")
+    a = box_mesh((0.0, 0.0, 0.0), (10.0, 10.0, 10.0))
+    b = box_mesh((5.0, 2.0, -3.0), (20.0, 8.0, 7.0))
+    result = lungs3d.boolean_intersection(a, b, engine)
+    assert lungs3d.is_watertight(result)
+    assert lungs3d.mesh_volume_ml(result) == pytest.approx(5 * 6 * 7 / 1000.0, rel=1e-3)
+
+
+@pytest.mark.parametrize("engine", ["manifold", "vtk"])
+def test_failed_boolean_raises(engine):
+    if engine == "manifold" and lungs3d.manifold3d is None:
+        pytest.skip("manifold3d not installed")
+    a = box_mesh((0.0, 0.0, 0.0), (10.0, 10.0, 10.0))
+    b = box_mesh((50.0, 50.0, 50.0), (60.0, 60.0, 60.0))
+    with pytest.raises(GeometryError, match="empty"):
+        lungs3d.boolean_intersection(a, b, engine)
+
+
+def test_boolean_refuses_open_input_and_unknown_engine():
+    closed = box_mesh((0.0, 0.0, 0.0), (10.0, 10.0, 10.0))
+    points, triangles = lungs3d.arrays_from_polydata(closed)
+    open_mesh = lungs3d.polydata_from_arrays(points, triangles[:-1])
+    if lungs3d.manifold3d is not None:
+        with pytest.raises(GeometryError, match="not a closed manifold"):
+            lungs3d.boolean_intersection(open_mesh, closed, "manifold")
+    with pytest.raises(GeometryError, match="engine"):
+        lungs3d.boolean_intersection(closed, closed, "cgal")
+
+
+def test_refiner_smooths_a_closed_mesh_and_checks_its_input():
+    box = box_mesh((0.0, 0.0, 0.0), (40.0, 30.0, 20.0))
+    refiner = lungs3d.LungRefiner(box, subdivisions=1)
+    coarse, fine = refiner.refine(0.9), refiner.refine(0.0)
+    for mesh in (coarse, fine):
+        assert lungs3d.is_watertight(mesh)
+    assert coarse.GetNumberOfPolys() < fine.GetNumberOfPolys()
+    # Loop subdivision shrinks the box's corners but keeps its bulk
+    assert 0.6 * 24.0 < lungs3d.mesh_volume_ml(fine) < 24.0
+    with pytest.raises(GeometryError, match="reduction"):
+        refiner.refine(1.0)
+    with pytest.raises(GeometryError, match="subdivisions"):
+        lungs3d.LungRefiner(box, subdivisions=-1)
+    points, triangles = lungs3d.arrays_from_polydata(box)
+    with pytest.raises(GeometryError, match="not closed"):
+        lungs3d.LungRefiner(lungs3d.polydata_from_arrays(points, triangles[:-2]))
+
+
+def test_split_puts_the_patients_left_lung_on_the_images_right():
+    fields = lungs3d.split_lung_mask(two_lung_mask(), FRAME)
+    assert np.nonzero(fields["left"])[1].min() > 60
+    assert np.nonzero(fields["right"])[1].max() < 60
+    one_region = np.zeros(FRAME.pa_shape, bool)
+    one_region[30:70, 20:100] = True
+    fields = lungs3d.split_lung_mask(one_region, FRAME)
+    assert fields["left"].sum() == fields["right"].sum() == 40 * 40
+
+
+# --- the stage ------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("method", ["plain", "support"])
+def test_reconstruct_lungs_gives_two_closed_lungs_of_the_right_size(method, tmp_path):
+    models = lungs3d.reconstruct_lungs(two_lung_mask(), cage_points(), FRAME,
+                                       options=lungs3d.LungOptions(method=method))
+    cylinder_ml = np.pi * (15 * S) ** 2 * 160.0 / 1000.0  # disk extruded over the cage depth (A -180..-20)
+    for side in lungs3d.SIDES:
+        assert lungs3d.is_watertight(models.meshes[side])
+        assert models.volumes_ml[side] == pytest.approx(cylinder_ml, rel=0.12)
+        assert lungs3d.mesh_volume_ml(models.stages["intersection"][side]) == pytest.approx(cylinder_ml, rel=0.03)
+    # the patient's left lung has the smaller R (more negative: toward the patient's left)
+    centre = {side: vtk_to_numpy(models.meshes[side].GetPoints().GetData()).mean(axis=0) for side in lungs3d.SIDES}
+    assert centre["left"][0] < centre["right"][0]
+    assert {"extrusion", "hull", "intersection", "refined"} <= set(models.stages)
+    merged = models.merged()
+    labels = vtk_to_numpy(merged.GetCellData().GetArray("lung"))
+    assert set(np.unique(labels)) == {1, 2}
+    path = tmp_path / "lungs.vtp"
+    lungs3d.write_lungs_vtp(path, models)
+    assert path.stat().st_size > 1000
+
+
+def test_lateral_field_carves_the_support():
+    lateral = np.zeros(FRAME.lateral_shape, bool)
+    lateral[35:65, 20:60] = True  # A -120..-40 mm: half the cage depth
+    full = lungs3d.reconstruct_lungs(two_lung_mask(), cage_points(), FRAME)
+    carved = lungs3d.reconstruct_lungs(two_lung_mask(), cage_points(), FRAME, lateral_lung_mask=lateral)
+    for side in lungs3d.SIDES:
+        assert carved.volumes_ml[side] < 0.7 * full.volumes_ml[side]
+
+
+@pytest.mark.parametrize("mask, points, match", [
+    (np.zeros(FRAME.pa_shape, bool), cage_points(), "empty"),
+    (np.ones((10, 10), bool), cage_points(), "shape"),
+    (disk_mask(FRAME.pa_shape, (50, 35), 15), cage_points(), "no left lung"),
+    (two_lung_mask(), np.zeros((10, 2)), r"\(N, 3\)"),
+    (two_lung_mask(), np.zeros((3, 3)), "do not span"),
+    (two_lung_mask(), np.full((10, 3), np.nan), "NaN"),
+])
+def test_bad_input_is_named(mask, points, match):
+    with pytest.raises((MaskError, GeometryError), match=match):
+        lungs3d.reconstruct_lungs(mask, points, FRAME)
+
+
+def test_bad_options_and_lateral_mask_are_named():
+    with pytest.raises(GeometryError, match="method"):
+        lungs3d.LungOptions(method="magic")
+    with pytest.raises(GeometryError, match="reduction"):
+        lungs3d.LungOptions(reduction=1.5)
+    with pytest.raises(MaskError, match="lateral lung mask"):
+        lungs3d.reconstruct_lungs(two_lung_mask(), cage_points(), FRAME, lateral_lung_mask=np.ones((5, 5), bool))
+
+
+def test_cage_away_from_the_fields_is_reported():
+    far_cage = box_points((-230.0, -180.0, -400.0), (-10.0, -20.0, -300.0), 4)  # below the image
+    with pytest.raises(GeometryError):
+        lungs3d.reconstruct_lungs(two_lung_mask(), far_cage, FRAME)
+
+
+class _Border:
+    """A stand-in lateral border curve at a fixed column (px)."""
+
+    def __init__(self, col):
+        self.col = col
+
+    def col_at(self, row):
+        return float(self.col) if 10 <= row <= 90 else float("nan")
+
+
+def test_lateral_borders_widen_the_extrusion_depth():
+    borders = {"front": _Border(2), "rear": _Border(98)}  # A -5 .. -197 mm, beyond the cage's -20 .. -180
+    models = lungs3d.reconstruct_lungs(two_lung_mask(), cage_points(), FRAME, borders=borders,
+                                       options=lungs3d.LungOptions(method="plain", depth_margin_mm=0.0))
+    bounds = models.stages["extrusion"]["left"].GetBounds()
+    assert bounds[2] == pytest.approx(-197.0) and bounds[3] == pytest.approx(-5.0)

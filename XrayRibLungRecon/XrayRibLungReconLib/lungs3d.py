@@ -1,0 +1,769 @@
+"""The 3D lungs from the PA lung fields and the rib cage (method.md section 5, and beyond it).
+
+The paper's construction, per lung:
+
+1. **extrusion**: the lung's PA contour extruded along the anterior-posterior axis over
+   the rib cage's depth (a closed prism, flat sides);
+2. **hull**: the rib-cage interior, ``vtkDelaunay3D`` of the interior-cluster vertices of
+   all deformed ribs (a convex closed surface);
+3. **intersection**: the Boolean intersection of the two (``manifold3d`` by default,
+   ``vtkBooleanOperationPolyDataFilter`` selectable); a failed Boolean raises
+   ``GeometryError``, it is never passed on;
+4. **refined**: cleaned, triangulated, checked manifold, evened to about 3000 triangles
+   (a Boolean's long flat faces split, a marching-cubes surface decimated), then
+   ``vtkQuadricDecimation`` to a reduction fraction and ``vtkLoopSubdivisionFilter``.
+   ``LungRefiner`` caches the evened mesh so a slider only re-runs the last two.
+
+Beyond the paper (``LungOptions.method = "support"``, the default; each part measured
+against the plain construction in ``Testing/benchmarks/benchmark_lungs3d.py``): the PA
+lung field a radiologist draws stops at the heart and the diaphragm, while a third of
+the lung lies behind them. The support replaces each field by its convex hull (the lung
+behind the heart's notch and the hilum) and, when the lateral lung field is known,
+continues it down to the cage's bottom (the posterior recesses behind the dome) and
+cuts it with the extruded lateral field. The voxels of the support inside the cage
+hull (``voxel_mm`` grid) are meshed by marching cubes after ``smoothing_mm`` of
+Gaussian smoothing, then refined like the intersection.
+
+Tried and dropped (measured worse): a two-view tomography reading each ray's lung
+thickness from the image darkness. The display gamma is recovered from the images
+alone (both views integrate the same attenuation per slice), but the no-lung level of
+a ray is not: interpolated across the field it misses the body's shape, and lateral
+rays also cross the arms, so the thickness estimates correlated only 0.5-0.6 with the
+truth and the lungs came out at a third of their volume.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import ndimage
+from scipy.spatial import ConvexHull
+from skimage import measure
+from skimage.morphology import convex_hull_image
+from vtkmodules.util.numpy_support import numpy_to_vtk, vtk_to_numpy
+from vtkmodules.vtkCommonCore import vtkIntArray, vtkPoints
+from vtkmodules.vtkCommonDataModel import vtkCellArray, vtkPolyData
+from vtkmodules.vtkFiltersCore import (
+    vtkAppendPolyData,
+    vtkCleanPolyData,
+    vtkDelaunay3D,
+    vtkMassProperties,
+    vtkQuadricDecimation,
+    vtkTriangleFilter,
+)
+from vtkmodules.vtkFiltersGeneral import vtkBooleanOperationPolyDataFilter
+from vtkmodules.vtkFiltersGeometry import vtkDataSetSurfaceFilter
+from vtkmodules.vtkFiltersModeling import vtkLoopSubdivisionFilter
+
+from .errors import GeometryError, MaskError
+from .geometry import ImageFrame
+from .scores import voxelize_mesh
+
+try:  # optional: fast, guaranteed-manifold Booleans
+    import manifold3d
+except ImportError:  # pragma: no cover - exercised only without the package
+    manifold3d = None
+
+SIDES = ("left", "right")
+LUNG_LABELS = {"left": 1, "right": 2}  # as in the truth lungs.nrrd
+ENGINES = ("manifold", "vtk")
+METHODS = ("support", "plain")
+
+
+@dataclass
+class LungOptions:
+    """Settings of the lung stage. Lengths in mm."""
+
+    method: str = "support"  # "support" (beyond the paper) or "plain" (the paper's intersection)
+    convex_fields: bool = True  # support: each PA field's convex hull (the lung behind the heart's notch)
+    extend_down: bool = True  # support with a lateral field: PA field columns down to the cage's bottom
+    engine: str = "manifold"  # Boolean engine: "manifold" or "vtk" (falls back to vtk without manifold3d)
+    # quadric decimation reduction (0..1 of the evened mesh's triangles): the largest reduction within 0.001
+    # of the best mean Dice in the sweep of benchmark_lungs3d.py (3 cases x 2 support inputs, reference CT:
+    # 0.0/0.5/0.7/0.8/0.9/0.95 -> 0.7782/0.7781/0.7779/0.7774/0.7762/0.7676)
+    reduction: float = 0.8
+    subdivisions: int = 1  # Loop subdivision passes
+    contour_step_mm: float = 3.0  # vertex spacing of the discretized PA contour
+    depth_margin_mm: float = 5.0  # the extrusion reaches this far beyond the cage's depth
+    voxel_mm: float = 2.5  # working grid of the support (2.0 measured no better, twice the time)
+    smoothing_mm: float = 3.0  # Gaussian smoothing of the support before meshing
+
+    def __post_init__(self):
+        if self.method not in METHODS:
+            raise GeometryError(f"lung method is {self.method!r} (must be one of {', '.join(METHODS)})")
+        if self.engine not in ENGINES:
+            raise GeometryError(f"Boolean engine is {self.engine!r} (must be one of {', '.join(ENGINES)})")
+        if not 0.0 <= self.reduction < 1.0:
+            raise GeometryError(f"reduction is {self.reduction} (must be in [0, 1))")
+        for name in ("contour_step_mm", "voxel_mm"):
+            if not getattr(self, name) > 0:
+                raise GeometryError(f"lung option {name} is {getattr(self, name)} (must be positive)")
+
+
+@dataclass
+class LungModels:
+    """Both lungs as closed surfaces (RAS mm, image frame) with every stage, volumes and timings."""
+
+    meshes: dict[str, vtkPolyData]  # 'left', 'right': refined closed surfaces
+    stages: dict[str, dict[str, vtkPolyData]]  # stage -> side -> mesh ('extrusion', 'hull', 'intersection', ...)
+    volumes_ml: dict[str, float]
+    timings_s: dict[str, float]
+    warnings: list[str] = field(default_factory=list)
+
+    def merged(self) -> vtkPolyData:
+        """Both lungs in one mesh with the cell array ``lung`` = 1 (left) / 2 (right)."""
+        return merge_lungs(self.meshes)
+
+
+# --- mesh helpers ------------------------------------------------------------------------
+
+def polydata_from_arrays(points: np.ndarray, triangles: np.ndarray) -> vtkPolyData:
+    """A triangle ``vtkPolyData`` of (N,3) points (mm) and (M,3) point ids."""
+    poly = vtkPolyData()
+    vtk_points = vtkPoints()
+    vtk_points.SetData(numpy_to_vtk(np.ascontiguousarray(points, dtype=float), deep=True))
+    poly.SetPoints(vtk_points)
+    triangles = np.ascontiguousarray(triangles, dtype=np.int64).reshape(-1, 3)
+    cells = vtkCellArray()
+    offsets = np.arange(0, 3 * len(triangles) + 1, 3, dtype=np.int64)
+    cells.SetData(numpy_to_vtk(offsets, deep=True), numpy_to_vtk(triangles.ravel(), deep=True))
+    poly.SetPolys(cells)
+    return poly
+
+
+def arrays_from_polydata(poly: vtkPolyData) -> tuple[np.ndarray, np.ndarray]:
+    """(points (N,3) mm, triangles (M,3)) of a mesh, triangulated first."""
+    tri = vtkTriangleFilter()
+    tri.SetInputData(poly)
+    tri.PassVertsOff()
+    tri.PassLinesOff()
+    tri.Update()
+    out = tri.GetOutput()
+    if out.GetNumberOfPoints() == 0 or out.GetNumberOfPolys() == 0:
+        return np.zeros((0, 3)), np.zeros((0, 3), np.int64)
+    points = vtk_to_numpy(out.GetPoints().GetData()).astype(float)
+    triangles = vtk_to_numpy(out.GetPolys().GetConnectivityArray()).astype(np.int64).reshape(-1, 3)
+    return points, triangles
+
+
+def edge_counts(poly: vtkPolyData) -> tuple[int, int]:
+    """(boundary edges, non-manifold edges) of a mesh; (0, 0) for a closed 2-manifold."""
+    _, triangles = arrays_from_polydata(poly)
+    if len(triangles) == 0:
+        return 0, 0
+    edges = np.sort(np.concatenate([triangles[:, [0, 1]], triangles[:, [1, 2]], triangles[:, [2, 0]]]), axis=1)
+    _, counts = np.unique(edges, axis=0, return_counts=True)
+    return int(np.count_nonzero(counts == 1)), int(np.count_nonzero(counts > 2))
+
+
+def is_watertight(poly: vtkPolyData) -> bool:
+    """True when the mesh has triangles and every edge is shared by exactly two of them."""
+    if poly is None or poly.GetNumberOfPolys() == 0:
+        return False
+    return edge_counts(poly) == (0, 0)
+
+
+def is_consistently_oriented(poly: vtkPolyData) -> bool:
+    """True when the mesh is watertight and every directed edge occurs once (neighbours wound alike)."""
+    if not is_watertight(poly):
+        return False
+    _, triangles = arrays_from_polydata(poly)
+    directed = np.concatenate([triangles[:, [0, 1]], triangles[:, [1, 2]], triangles[:, [2, 0]]])
+    return len(np.unique(directed, axis=0)) == len(directed)
+
+
+def mesh_volume_ml(poly: vtkPolyData) -> float:
+    """Enclosed volume (mL) of a closed mesh in mm."""
+    if poly.GetNumberOfPolys() == 0:
+        return 0.0
+    mass = vtkMassProperties()
+    mass.SetInputData(_triangulated(poly))
+    mass.Update()
+    return float(mass.GetVolume()) / 1000.0
+
+
+def _triangulated(poly: vtkPolyData) -> vtkPolyData:
+    tri = vtkTriangleFilter()
+    tri.SetInputData(poly)
+    tri.Update()
+    return tri.GetOutput()
+
+
+def _signed_volume(points: np.ndarray, triangles: np.ndarray) -> float:
+    a, b, c = (points[triangles[:, n]] for n in range(3))
+    return float(np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6.0)
+
+
+def _outward(points: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """Triangles wound so the closed mesh has positive volume (normals outward)."""
+    return triangles[:, ::-1].copy() if _signed_volume(points, triangles) < 0 else triangles
+
+
+def merge_lungs(meshes: dict[str, vtkPolyData]) -> vtkPolyData:
+    """One mesh of the given lungs with the cell array ``lung`` (1 left, 2 right)."""
+    append = vtkAppendPolyData()
+    for side in SIDES:
+        if side not in meshes:
+            continue
+        mesh = vtkPolyData()
+        mesh.DeepCopy(meshes[side])
+        labels = vtkIntArray()
+        labels.SetName("lung")
+        labels.SetNumberOfTuples(mesh.GetNumberOfCells())
+        labels.Fill(LUNG_LABELS[side])
+        mesh.GetCellData().AddArray(labels)
+        append.AddInputData(mesh)
+    if append.GetNumberOfInputConnections(0) == 0:
+        raise GeometryError("no lung mesh to merge")
+    append.Update()
+    return append.GetOutput()
+
+
+def write_lungs_vtp(path, models: LungModels) -> None:
+    """Write both lungs to ``path`` (.vtp, RAS mm) with the cell array ``lung``."""
+    from vtkmodules.vtkIOXML import vtkXMLPolyDataWriter
+
+    writer = vtkXMLPolyDataWriter()
+    writer.SetFileName(str(path))
+    writer.SetInputData(models.merged())
+    if not writer.Write():
+        raise GeometryError(f"could not write the lungs to {path}")
+
+
+# --- inputs ------------------------------------------------------------------------------
+
+def split_lung_mask(lung_mask_pa: np.ndarray, frame: ImageFrame) -> dict[str, np.ndarray]:
+    """Left and right lung fields of a PA mask: the two largest regions, the one on the image's
+    right half is the patient's left lung. A single region is cut at the image midline."""
+    mask = np.asarray(lung_mask_pa)
+    if mask.shape != tuple(frame.pa_shape):
+        raise MaskError(f"PA lung mask has shape {mask.shape} but the PA image is {tuple(frame.pa_shape)}")
+    mask = mask.astype(bool)
+    if not mask.any():
+        raise MaskError("PA lung mask is empty: no lung field to extrude")
+    labels, count = ndimage.label(mask)
+    sizes = ndimage.sum_labels(mask, labels, np.arange(1, count + 1))
+    order = np.argsort(sizes)[::-1] + 1
+    middle = mask.shape[1] / 2.0
+    if count == 1 or sizes[order[1] - 1] < 0.1 * sizes[order[0] - 1]:
+        region = labels == order[0]
+        cols = np.arange(mask.shape[1])
+        fields = {"left": region & (cols >= middle)[None, :], "right": region & (cols < middle)[None, :]}
+    else:
+        a, b = (labels == order[0]), (labels == order[1])
+        a_is_left = ndimage.center_of_mass(a)[1] > ndimage.center_of_mass(b)[1]
+        fields = {"left": a if a_is_left else b, "right": b if a_is_left else a}
+    for side in SIDES:
+        if fields[side].sum() < 20:
+            raise MaskError(f"PA lung mask has no {side} lung field (the patient's left lung is on the image's "
+                            "right half)")
+    return fields
+
+
+def check_interior_points(points) -> np.ndarray:
+    """Interior rib-cage points as an (N,3) float array, or ``GeometryError`` naming the problem."""
+    points = np.asarray(points, dtype=float)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise GeometryError(f"interior points have shape {points.shape}, not (N, 3) RAS mm")
+    if not np.isfinite(points).all():
+        raise GeometryError("interior points contain NaN or infinite coordinates")
+    if len(points) < 4 or np.linalg.matrix_rank(points - points.mean(axis=0)) < 3:
+        raise GeometryError(f"{len(points)} interior points do not span a 3D rib cage (need 4+ not on one plane)")
+    return points
+
+
+# --- 1. extrusion ------------------------------------------------------------------------
+
+def field_contour_px(region: np.ndarray, step_px: float) -> np.ndarray:
+    """Outer contour (N,2) (row, col) of the largest region, vertices about ``step_px`` apart, open ring."""
+    padded = np.pad(region.astype(float), 1)
+    contours = measure.find_contours(padded, 0.5)
+    if not contours:
+        raise MaskError("lung field has no contour")
+    contour = max(contours, key=len)[:-1] - 1.0
+    lengths = np.linalg.norm(np.diff(contour, axis=0, append=contour[:1]), axis=1)
+    arc = np.concatenate([[0.0], np.cumsum(lengths)])
+    count = max(8, int(round(arc[-1] / step_px)))
+    closed = np.vstack([contour, contour[:1]])
+    at = np.linspace(0.0, arc[-1], count, endpoint=False)
+    return np.stack([np.interp(at, arc, closed[:, 0]), np.interp(at, arc, closed[:, 1])], axis=1)
+
+
+def triangulate_polygon(xy: np.ndarray) -> np.ndarray:
+    """Triangles (M,3) of a simple polygon (N,2), counter-clockwise input."""
+    if manifold3d is not None:
+        return np.asarray(manifold3d.triangulate([np.ascontiguousarray(xy, dtype=float)]), dtype=np.int64)
+    from vtkmodules.vtkFiltersGeneral import vtkContourTriangulator
+
+    poly = polydata_from_arrays(np.column_stack([xy, np.zeros(len(xy))]), np.zeros((0, 3), np.int64))
+    lines = vtkCellArray()
+    lines.InsertNextCell(len(xy) + 1)
+    for n in list(range(len(xy))) + [0]:
+        lines.InsertCellPoint(n)
+    poly.SetLines(lines)
+    tri = vtkContourTriangulator()
+    tri.SetInputData(poly)
+    tri.Update()
+    return vtk_to_numpy(tri.GetOutput().GetPolys().GetConnectivityArray()).astype(np.int64).reshape(-1, 3)
+
+
+def prism(polygon: np.ndarray, embed, range_mm: tuple[float, float]) -> vtkPolyData:
+    """Closed prism of a simple 2D polygon (N,2) mm swept over ``range_mm`` along the third axis;
+    ``embed(polygon, value)`` returns the (N,3) RAS points of the polygon at that value."""
+    area = 0.5 * np.sum(polygon[:, 0] * np.roll(polygon[:, 1], -1) - np.roll(polygon[:, 0], -1) * polygon[:, 1])
+    if area < 0:
+        polygon = polygon[::-1]
+    cap = triangulate_polygon(polygon)
+    n = len(polygon)
+    points = np.vstack([embed(polygon, min(range_mm)), embed(polygon, max(range_mm))])
+    ring = np.arange(n)
+    nxt = np.roll(ring, -1)
+    sides = np.vstack([np.column_stack([nxt, ring, ring + n]), np.column_stack([nxt, ring + n, nxt + n])])
+    triangles = np.vstack([cap, cap[:, ::-1] + n, sides])
+    return polydata_from_arrays(points, _outward(points, triangles))
+
+
+def extrude_contour(contour_px: np.ndarray, frame: ImageFrame, a_range_mm: tuple[float, float]) -> vtkPolyData:
+    """Closed prism: the PA contour (row, col px) extruded along A between ``a_range_mm`` (RAS mm)."""
+    rs = frame.pa_pixel_to_ras(contour_px[:, 0], contour_px[:, 1])[:, [0, 2]]  # (R, S) mm
+    return prism(rs, lambda p, a: np.column_stack([p[:, 0], np.full(len(p), a), p[:, 1]]), a_range_mm)
+
+
+# --- 2. the rib-cage interior ---------------------------------------------------------------
+
+def cage_hull(points: np.ndarray) -> vtkPolyData:
+    """The rib-cage interior: the surface of ``vtkDelaunay3D`` of the points (RAS mm), closed and outward.
+
+    With near-degenerate points Delaunay 3D can leave a surface that is not closed, not manifold or has
+    sliver faces of no definite orientation; the convex hull it should be is then computed directly
+    (manifold3d, else qhull).
+    """
+    vtk_points = vtkPoints()
+    vtk_points.SetData(numpy_to_vtk(np.ascontiguousarray(points, dtype=float), deep=True))
+    cloud = vtkPolyData()
+    cloud.SetPoints(vtk_points)
+    delaunay = vtkDelaunay3D()
+    delaunay.SetInputData(cloud)
+    delaunay.SetAlpha(0.0)
+    surface = vtkDataSetSurfaceFilter()
+    surface.SetInputConnection(delaunay.GetOutputPort())
+    clean = vtkCleanPolyData()
+    clean.SetInputConnection(surface.GetOutputPort())
+    clean.Update()
+    hull_points, triangles = arrays_from_polydata(clean.GetOutput())
+    hull = _outward_convex(hull_points, triangles) if len(triangles) >= 4 else None
+    if hull is not None and is_consistently_oriented(hull):
+        return hull
+    if manifold3d is not None:
+        solid = manifold3d.Manifold.hull_points(np.ascontiguousarray(points, dtype=np.float64)).to_mesh()
+        return polydata_from_arrays(np.asarray(solid.vert_properties, dtype=float)[:, :3],
+                                    np.asarray(solid.tri_verts, dtype=np.int64))
+    qhull = ConvexHull(points)
+    triangles = qhull.simplices.astype(np.int64)
+    a, b, c = (points[triangles[:, n]] for n in range(3))
+    flip = np.einsum("ij,ij->i", np.cross(b - a, c - a), qhull.equations[:, :3]) < 0
+    triangles[flip] = triangles[flip][:, ::-1]
+    return polydata_from_arrays(points, triangles)
+
+
+def _outward_convex(points: np.ndarray, triangles: np.ndarray) -> vtkPolyData:
+    """The convex surface with unused points dropped and every triangle facing away from the centre."""
+    used = np.unique(triangles)
+    remap = np.full(len(points), -1)
+    remap[used] = np.arange(len(used))
+    points, triangles = points[used], remap[triangles]
+    centre = points.mean(axis=0)
+    a, b, c = (points[triangles[:, n]] for n in range(3))
+    inward = np.einsum("ij,ij->i", np.cross(b - a, c - a), (a + b + c) / 3.0 - centre) < 0
+    triangles[inward] = triangles[inward][:, ::-1]
+    return polydata_from_arrays(points, triangles)
+
+
+# --- 3. Boolean intersection ------------------------------------------------------------------
+
+def _check_boolean_result(result: vtkPolyData, engine: str) -> vtkPolyData:
+    if result is None or result.GetNumberOfPolys() == 0:
+        raise GeometryError(f"the {engine} Boolean intersection is empty: the lung field and the rib cage "
+                            "do not overlap")
+    boundary, non_manifold = edge_counts(result)
+    if boundary or non_manifold:
+        raise GeometryError(f"the {engine} Boolean intersection is not a closed surface ({boundary} open and "
+                            f"{non_manifold} non-manifold edges)")
+    return result
+
+
+def _to_manifold(poly: vtkPolyData, what: str):
+    points, triangles = arrays_from_polydata(poly)
+    mesh = manifold3d.Mesh(vert_properties=np.ascontiguousarray(points, dtype=np.float32),
+                           tri_verts=np.ascontiguousarray(triangles, dtype=np.uint32))
+    solid = manifold3d.Manifold(mesh)
+    if solid.status() != manifold3d.Error.NoError:
+        raise GeometryError(f"{what} is not a closed manifold surface ({solid.status()}); the Boolean needs one")
+    return solid
+
+
+def boolean_intersection(a: vtkPolyData, b: vtkPolyData, engine: str = "manifold") -> vtkPolyData:
+    """Intersection of two closed surfaces (mm). ``engine`` is ``"manifold"`` (manifold3d) or ``"vtk"``
+    (``vtkBooleanOperationPolyDataFilter``). Raises ``GeometryError`` when the result is empty, open
+    or non-manifold, or when manifold3d is asked for but not installed."""
+    if engine not in ENGINES:
+        raise GeometryError(f"Boolean engine is {engine!r} (must be one of {', '.join(ENGINES)})")
+    for what, mesh in (("first", a), ("second", b)):
+        if not isinstance(mesh, vtkPolyData) or mesh.GetNumberOfPolys() == 0:
+            raise GeometryError(f"the {what} Boolean operand has no surface")
+    if engine == "manifold":
+        if manifold3d is None:
+            raise GeometryError("the manifold Boolean engine needs the manifold3d package (pip install manifold3d);"
+                                " use engine='vtk' instead")
+        result = _to_manifold(a, "the first operand") ^ _to_manifold(b, "the second operand")
+        mesh = result.to_mesh()
+        points = np.asarray(mesh.vert_properties, dtype=float)[:, :3]
+        triangles = np.asarray(mesh.tri_verts, dtype=np.int64)
+        if len(triangles) == 0:
+            return _check_boolean_result(None, engine)
+        return _check_boolean_result(polydata_from_arrays(points, triangles), engine)
+    boolean = vtkBooleanOperationPolyDataFilter()
+    boolean.SetOperationToIntersection()
+    boolean.SetInputData(0, _triangulated(a))
+    boolean.SetInputData(1, _triangulated(b))
+    boolean.Update()
+    clean = vtkCleanPolyData()
+    clean.SetInputData(boolean.GetOutput())
+    clean.Update()
+    return _check_boolean_result(_triangulated(clean.GetOutput()), engine)
+
+
+# --- 4. refinement ----------------------------------------------------------------------------
+
+def clean_manifold_mesh(raw_mesh: vtkPolyData) -> vtkPolyData:
+    """The mesh cleaned (merged points) and triangulated; ``GeometryError`` unless closed and manifold."""
+    if not isinstance(raw_mesh, vtkPolyData) or raw_mesh.GetNumberOfPolys() == 0:
+        raise GeometryError("the lung mesh to refine has no surface")
+    clean = vtkCleanPolyData()
+    clean.SetInputData(raw_mesh)
+    tri = vtkTriangleFilter()
+    tri.SetInputConnection(clean.GetOutputPort())
+    tri.PassVertsOff()
+    tri.PassLinesOff()
+    tri.Update()
+    mesh = tri.GetOutput()
+    boundary, non_manifold = edge_counts(mesh)
+    if boundary or non_manifold:
+        raise GeometryError(f"the lung mesh to refine is not closed and manifold ({boundary} open, "
+                            f"{non_manifold} non-manifold edges)")
+    out = vtkPolyData()
+    out.SetPoints(mesh.GetPoints())
+    out.SetPolys(mesh.GetPolys())
+    return out
+
+
+def uniform_mesh(mesh: vtkPolyData, triangles: int) -> vtkPolyData:
+    """A closed mesh brought to about ``triangles`` well-shaped triangles: finer meshes quadric-decimated,
+    coarse ones (a Boolean's long flat faces) adaptively subdivided to an even edge length."""
+    count = mesh.GetNumberOfPolys()
+    if count > 1.5 * triangles:
+        decimate = vtkQuadricDecimation()
+        decimate.SetInputData(mesh)
+        decimate.SetTargetReduction(1.0 - triangles / count)
+        decimate.VolumePreservationOn()
+        decimate.Update()
+        out = decimate.GetOutput()
+        return out if is_watertight(out) else mesh
+    if manifold3d is None:  # without manifold3d the coarse Boolean faces are decimated as they are
+        return mesh
+    area = vtkMassProperties()
+    area.SetInputData(mesh)
+    area.Update()
+    # edges are split into equal pieces, which leaves slivers: about 4x the equilateral count
+    edge_mm = 2.0 * float(np.sqrt(4.0 * area.GetSurfaceArea() / (np.sqrt(3.0) * triangles)))
+    refined = _to_manifold(mesh, "the lung mesh").refine_to_length(edge_mm).to_mesh()
+    out = polydata_from_arrays(np.asarray(refined.vert_properties, dtype=float)[:, :3],
+                               np.asarray(refined.tri_verts, dtype=np.int64))
+    return out if is_watertight(out) else mesh
+
+
+class LungRefiner:
+    """The interactive refinement (the Slicer slider path). The constructor cleans the mesh, checks it is
+    closed and manifold and evens it to ``triangles`` triangles (cached); ``refine`` re-runs only
+    quadric decimation (``reduction`` 0..1 of the cached triangles) and Loop subdivision."""
+
+    def __init__(self, raw_mesh: vtkPolyData, subdivisions: int = 1, triangles: int = 3000):
+        if int(subdivisions) < 0:
+            raise GeometryError(f"subdivisions is {subdivisions} (must be 0 or more)")
+        self.subdivisions = int(subdivisions)
+        self.mesh = uniform_mesh(clean_manifold_mesh(raw_mesh), int(triangles))
+        self.warnings: list[str] = []
+
+    def _decimated(self, reduction: float) -> vtkPolyData:
+        decimate = vtkQuadricDecimation()
+        decimate.SetInputData(self.mesh)
+        decimate.VolumePreservationOn()
+        decimate.SetTargetReduction(reduction)
+        decimate.Update()
+        return decimate.GetOutput()
+
+    def refine(self, reduction: float) -> vtkPolyData:
+        """The smoothed lung (mm) for a decimation ``reduction`` in [0, 1); a decimation that would leave
+        open or non-manifold edges is retried with less reduction (noted in ``warnings``)."""
+        reduction = float(reduction)
+        if not 0.0 <= reduction < 1.0:
+            raise GeometryError(f"reduction is {reduction} (must be in [0, 1))")
+        used = reduction
+        mesh = self._decimated(used) if used > 0 else self.mesh
+        while not is_watertight(mesh) and used > 0.05:
+            used *= 0.8
+            mesh = self._decimated(used)
+        if not is_watertight(mesh):
+            mesh, used = self.mesh, 0.0
+        if used != reduction:
+            self.warnings.append(f"decimation by {reduction:.2f} broke the surface; used {used:.2f}")
+        out = vtkPolyData()
+        if self.subdivisions == 0:
+            out.DeepCopy(mesh)
+            return out
+        subdivide = vtkLoopSubdivisionFilter()
+        subdivide.SetInputData(mesh)
+        subdivide.SetNumberOfSubdivisions(self.subdivisions)
+        subdivide.Update()
+        out.DeepCopy(subdivide.GetOutput())
+        return out
+
+
+# --- voxel helpers ---------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class WorkGrid:
+    """A box of voxels ``[i, j, k]`` (S down, R down, A down) of ``voxel_mm`` starting at index ``origin``."""
+
+    voxel_mm: float
+    origin: tuple[int, int, int]
+    shape: tuple[int, int, int]
+
+    def centres_ras(self, axis: int) -> np.ndarray:
+        """RAS coordinate (mm) along ``axis`` (0: S, 1: R, 2: A) of the voxel centres."""
+        return -(self.origin[axis] + np.arange(self.shape[axis]) + 0.5) * self.voxel_mm
+
+
+def work_grid(frame: ImageFrame, voxel_mm: float) -> WorkGrid:
+    """The frame volume at ``voxel_mm`` (index 0 at the frame origin)."""
+    return WorkGrid(float(voxel_mm), (0, 0, 0), frame.volume_shape(voxel_mm))
+
+
+def hull_mask(hull: vtkPolyData, grid: WorkGrid) -> np.ndarray:
+    """Bool volume of the grid: voxel centres inside the closed hull surface (RAS mm)."""
+    if grid.origin != (0, 0, 0):
+        raise GeometryError("the hull is voxelized on a frame grid starting at index 0")
+    return voxelize_mesh(hull, grid.shape, grid.voxel_mm)
+
+
+def image_on_grid(image: np.ndarray, frame: ImageFrame, grid: WorkGrid, view: str, order: int = 1) -> np.ndarray:
+    """A PA (rows x R) or lateral (rows x A) image sampled at the grid's (S, R) or (S, A) voxel centres."""
+    s = grid.centres_ras(0)
+    if view == "pa":
+        r = grid.centres_ras(1)
+        rows, cols = -s / frame.spacing_mm - 0.5, -r / frame.spacing_mm - 0.5
+    else:
+        a = grid.centres_ras(2)
+        rows = -(s - frame.lateral_offset_mm) / frame.spacing_mm - 0.5
+        cols = -a / frame.spacing_mm - 0.5
+    rr, cc = np.meshgrid(rows, cols, indexing="ij")
+    return ndimage.map_coordinates(np.asarray(image, dtype=np.float32), [rr, cc], order=order, mode="constant",
+                                   cval=0.0)
+
+
+def mask_to_mesh(mask: np.ndarray, grid: WorkGrid, smoothing_mm: float, level: float = 0.5) -> vtkPolyData:
+    """Closed surface (RAS mm, outward) of a bool grid volume, Gaussian-smoothed by ``smoothing_mm``."""
+    nonzero = np.nonzero(mask)
+    if len(nonzero[0]) == 0:
+        raise GeometryError("the lung volume is empty: no surface to build")
+    pad = 2 + int(np.ceil(2.0 * smoothing_mm / grid.voxel_mm))
+    lo = np.array([n.min() for n in nonzero]) - pad
+    hi = np.array([n.max() for n in nonzero]) + 1 + pad
+    crop = np.zeros(hi - lo, np.float32)
+    src_lo = np.maximum(lo, 0)
+    src_hi = np.minimum(hi, mask.shape)
+    crop[tuple(slice(a - b, c - b) for a, b, c in zip(src_lo, lo, src_hi))] = mask[
+        tuple(slice(a, c) for a, c in zip(src_lo, src_hi))]
+    values = crop
+    if smoothing_mm > 0:
+        values = ndimage.gaussian_filter(values, smoothing_mm / grid.voxel_mm)
+    if values.max() <= level:
+        raise GeometryError("the lung volume is empty: no surface to build")
+    verts, faces, _, _ = measure.marching_cubes(values, level=level)
+    index = verts + lo + np.asarray(grid.origin)
+    v = grid.voxel_mm
+    ras = np.stack([-(index[:, 1] + 0.5) * v, -(index[:, 2] + 0.5) * v, -(index[:, 0] + 0.5) * v], axis=1)
+    faces = faces.astype(np.int64)
+    return polydata_from_arrays(ras, _outward(ras, faces))
+
+
+# --- the stage ------------------------------------------------------------------------------
+
+def support_fields(fields: dict[str, np.ndarray], convex: bool, extend_down: bool) -> dict[str, np.ndarray]:
+    """The PA regions where each lung may be: the field, or its convex hull (the lung behind the heart's
+    notch and the hilum); ``extend_down`` continues every column of it to the image bottom (the
+    posterior recesses hidden behind the diaphragm dome; the cage and the lateral field bound them)."""
+    out = {}
+    for side, region in fields.items():
+        region = convex_hull_image(region) if convex else region.copy()
+        if extend_down:
+            cols = np.nonzero(region.any(axis=0))[0]
+            top = np.argmax(region[:, cols], axis=0)
+            rows = np.arange(region.shape[0])[:, None]
+            region[:, cols] |= rows >= top[None, :]
+        out[side] = region
+    return out
+
+
+def _field_support(fields: dict[str, np.ndarray], frame: ImageFrame, grid: WorkGrid,
+                   lateral_field: np.ndarray | None) -> dict[str, np.ndarray]:
+    """Per lung: the PA field extruded along A on the grid (and the lateral field extruded along R)."""
+    out = {}
+    lat = None
+    if lateral_field is not None:
+        lat = image_on_grid(lateral_field.astype(np.float32), frame, grid, "lat") >= 0.5
+    for side in SIDES:
+        pa = image_on_grid(fields[side].astype(np.float32), frame, grid, "pa") >= 0.5
+        extruded = np.broadcast_to(pa[:, :, None], grid.shape)
+        if lat is not None:
+            extruded = extruded & lat[:, None, :]
+        out[side] = np.array(extruded)
+    return out
+
+
+def _largest_filled(mask: np.ndarray) -> np.ndarray:
+    labels, count = ndimage.label(mask)
+    if count == 0:
+        return mask
+    sizes = ndimage.sum_labels(mask, labels, np.arange(1, count + 1))
+    return ndimage.binary_fill_holes(labels == 1 + int(np.argmax(sizes)))
+
+
+def reconstruct_lungs(lung_mask_pa: np.ndarray, interior_points: np.ndarray, frame: ImageFrame,
+                      borders: dict | None = None, pa_image: np.ndarray | None = None,
+                      lateral_image: np.ndarray | None = None, options: LungOptions | None = None,
+                      progress=None, lateral_lung_mask: np.ndarray | None = None) -> LungModels:
+    """Both lungs (RAS mm, image frame) from the PA lung fields and the rib cage's interior points.
+
+    ``lung_mask_pa``: bool PA image (patient's left lung on the image's right half).
+    ``interior_points``: (N,3) RAS mm, the interior clusters of all deformed ribs.
+    ``borders``: lateral rib-cage border curves ('rear'/'front') widening the extrusion's depth.
+    ``lateral_lung_mask``: bool lateral image of the lateral lung field, when known; it carves the
+    support from the side. ``pa_image``/``lateral_image`` are accepted for the agreed interface but not
+    used: reading lung thickness from the image darkness was measured worse than the support (see the
+    module text).
+    """
+    del pa_image, lateral_image  # see the docstring
+    options = options or LungOptions()
+    report = progress or (lambda fraction, message: None)
+    warnings: list[str] = []
+    timings: dict[str, float] = {}
+    start = time.perf_counter()
+    points = check_interior_points(interior_points)
+    fields = split_lung_mask(lung_mask_pa, frame)
+    if lateral_lung_mask is not None:
+        lateral_lung_mask = np.asarray(lateral_lung_mask).astype(bool)
+        if lateral_lung_mask.shape != tuple(frame.lateral_shape):
+            raise MaskError(f"lateral lung mask has shape {lateral_lung_mask.shape} but the lateral image is "
+                            f"{tuple(frame.lateral_shape)}")
+        if not lateral_lung_mask.any():
+            raise MaskError("lateral lung mask is empty")
+    engine = options.engine
+    if engine == "manifold" and manifold3d is None:
+        warnings.append("manifold3d is not installed: the Boolean uses VTK (slower, less robust)")
+        engine = "vtk"
+
+    report(0.05, "extruding the PA lung fields")
+    t = time.perf_counter()
+    a_range = _depth_range(points, borders, frame, options.depth_margin_mm)
+    step_px = options.contour_step_mm / frame.spacing_mm
+    extrusions = {side: extrude_contour(field_contour_px(fields[side], step_px), frame, a_range) for side in SIDES}
+    timings["extrusion"] = time.perf_counter() - t
+
+    report(0.15, "rib-cage interior (Delaunay 3D)")
+    t = time.perf_counter()
+    hull = cage_hull(points)
+    timings["hull"] = time.perf_counter() - t
+
+    report(0.25, f"Boolean intersection ({engine})")
+    t = time.perf_counter()
+    intersections = {side: boolean_intersection(extrusions[side], hull, engine) for side in SIDES}
+    timings["intersection"] = time.perf_counter() - t
+    stages = {"extrusion": extrusions, "hull": {side: hull for side in SIDES}, "intersection": intersections}
+    raw = intersections
+    if options.method == "plain" and lateral_lung_mask is not None:
+        report(0.4, "carving with the lateral lung field")
+        t = time.perf_counter()
+        raw = _carve_lateral(intersections, lateral_lung_mask, frame, step_px, engine)
+        stages["lateral"] = raw
+        timings["lateral"] = time.perf_counter() - t
+    if options.method == "support":
+        report(0.4, "lung support: rib cage, PA fields" + (", lateral field" if lateral_lung_mask is not None else ""))
+        t = time.perf_counter()
+        raw = lung_support_meshes(fields, hull, frame, options, lateral_lung_mask)
+        stages["support"] = raw
+        timings["support"] = time.perf_counter() - t
+
+    report(0.8, "refining (decimation + Loop subdivision)")
+    t = time.perf_counter()
+    refiners = {side: LungRefiner(raw[side], options.subdivisions) for side in SIDES}
+    refined = {side: refiners[side].refine(options.reduction) for side in SIDES}
+    timings["refined"] = time.perf_counter() - t
+    stages["refined"] = refined
+    for side in SIDES:
+        warnings.extend(f"{side} lung: {w}" for w in refiners[side].warnings)
+        if not is_watertight(refined[side]):
+            warnings.append(f"the refined {side} lung is not watertight")
+    volumes = {side: mesh_volume_ml(refined[side]) for side in SIDES}
+    timings["total"] = time.perf_counter() - start
+    report(1.0, "lungs done")
+    return LungModels(refined, stages, volumes, timings, warnings)
+
+
+def lung_support_meshes(fields: dict[str, np.ndarray], hull: vtkPolyData, frame: ImageFrame, options: LungOptions,
+                        lateral_lung_mask: np.ndarray | None = None) -> dict[str, vtkPolyData]:
+    """Per lung, the closed surface of the voxels inside the rib-cage hull, the extruded PA support field
+    (``support_fields``) and, when given, the extruded lateral lung field."""
+    grid = work_grid(frame, options.voxel_mm)
+    cage = hull_mask(hull, grid)
+    regions = support_fields(fields, options.convex_fields, options.extend_down and lateral_lung_mask is not None)
+    out = {}
+    for side, support in _field_support(regions, frame, grid, lateral_lung_mask).items():
+        lung = _largest_filled(support & cage)
+        if not lung.any():
+            raise GeometryError(f"no {side} lung inside the rib cage and the lung field: do they overlap?")
+        out[side] = mask_to_mesh(lung, grid, options.smoothing_mm)
+    return out
+
+
+def _depth_range(points: np.ndarray, borders: dict | None, frame: ImageFrame, margin_mm: float):
+    """A range (RAS mm) spanning the rib cage's depth: the lateral border curves when given, else the points."""
+    a = points[:, 1]
+    lo, hi = float(a.min()), float(a.max())
+    if borders:
+        rows = np.arange(frame.lateral_shape[0], dtype=float)
+        cols = []
+        for name in ("rear", "front"):
+            curve = borders.get(name)
+            if curve is not None:
+                cols.append([curve.col_at(r) for r in rows])
+        if cols:
+            cols = np.asarray(cols, float)
+            cols = cols[np.isfinite(cols)]
+            if cols.size:
+                border_a = -(cols + 0.5) * frame.spacing_mm
+                lo, hi = min(lo, float(border_a.min())), max(hi, float(border_a.max()))
+    return lo - margin_mm, hi + margin_mm
+
+
+def _carve_lateral(meshes: dict[str, vtkPolyData], lateral_mask: np.ndarray, frame: ImageFrame,
+                   step_px: float, engine: str) -> dict[str, vtkPolyData]:
+    """The intersections cut by the lateral lung field extruded along R (the plain construction plus the side view)."""
+    region = _largest_filled(lateral_mask)
+    contour = field_contour_px(region, step_px)
+    sa = frame.lateral_pixel_to_ras(contour[:, 0], contour[:, 1])[:, [1, 2]]  # (A, S)
+    r_lo = -frame.pa_shape[1] * frame.spacing_mm - 10.0
+    solid = prism(sa, lambda p, r: np.column_stack([np.full(len(p), r), p]), (r_lo, 10.0))
+    return {side: boolean_intersection(mesh, solid, engine) for side, mesh in meshes.items()}
