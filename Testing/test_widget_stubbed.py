@@ -85,7 +85,7 @@ def test_every_stage_button_in_order(widget):
     widget.onReconstructLungsButton()
     assert p.leftLungModel is not None and p.rightLungModel is not None
     before = p.leftLungModel.GetPolyData()
-    p.reduction = 0.8  # the slider moves: only decimation + subdivision run again (timer stub fires at once)
+    p.reduction = 0.5  # the slider moves: only decimation + subdivision run again (timer stub fires at once)
     assert p.leftLungModel.GetPolyData() is not before
     p.voxelMm = 3.0
     widget.onReconstructVolumeButton()
