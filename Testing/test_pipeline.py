@@ -19,6 +19,7 @@ SAMPLE = Path(__file__).resolve().parents[1] / "Resources" / "SampleData"
 PA_FILE, LATERAL_FILE = SAMPLE / "XrayRibLungRecon-PA.nrrd", SAMPLE / "XrayRibLungRecon-Lateral.nrrd"
 TRUTH = SAMPLE / "truth"
 TRUE_INPUTS = ["--lung-mask-pa", str(TRUTH / "lung_mask_pa.png"), "--rib-masks", str(TRUTH / "ribs"),
+               "--lung-mask-lateral", str(TRUTH / "lung_mask_lateral.png"),
                "--lateral-points", str(TRUTH / "lateral_points.mrk.json")]
 
 
@@ -98,12 +99,13 @@ def reconstructed(tmp_path_factory):
 
 
 def test_reconstruct_writes_every_output_of_the_contract(reconstructed):
-    for name in ("lung_mask_pa.png", "measurements.json", "lateral_borders.json", "ribs.vtp", "lungs.vtp",
+    for name in ("lung_mask_pa.png", "lung_mask_lateral.png", "measurements.json", "lateral_borders.json", "ribs.vtp", "lungs.vtp",
                  "volume.nrrd", "volume_clipped.nrrd", "summary.json", "report.html", "scene.mrb"):
         assert (reconstructed / name).is_file(), name
     assert sorted(p.name for p in (reconstructed / "ribs").glob("rib_*.png"))
     summary = json.loads((reconstructed / "summary.json").read_text())
     assert summary["sources"]["rib masks"] == "given" and summary["sources"]["lung fields"] == "given"
+    assert summary["sources"]["lateral lung field"] == "given"
     for side in ("left", "right"):
         assert 300 < summary["lung_volumes_ml"][side] < 4000  # an adult lung, not a speck or a box
     assert set(summary["timings_s"]) >= {"rib cage", "lungs", "volume", "total"}
@@ -186,8 +188,9 @@ def test_a_lateral_exposed_higher_is_aligned_from_the_images(tmp_path):
     padded = np.pad(lateral.pixels, ((30, 0), (0, 0)), mode="edge")  # exposed 21 mm higher: its top shows more
     shifted = Radiograph(padded, lateral.spacing_mm, LATERAL, "shifted")
     save_radiograph(tmp_path / "lateral.nrrd", shifted)
+    pa_inputs = TRUE_INPUTS[:4] + TRUE_INPUTS[6:]  # the lateral lung mask belongs to the unshifted image
     code = main(["--quiet", "reconstruct", "--pa", str(PA_FILE), "--lateral", str(tmp_path / "lateral.nrrd"),
-                 *TRUE_INPUTS, "--no-volume", "--out", str(tmp_path / "out")])
+                 *pa_inputs, "--no-volume", "--out", str(tmp_path / "out")])
     assert code == 0
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())
     assert summary["view_alignment"]["offset_mm"] == pytest.approx(-21.0, abs=1.5)

@@ -200,7 +200,8 @@ def _load_originals(args):
 def _inputs_and_options(args):
     from .pipeline import ReconstructionInputs, ReconstructionOptions
 
-    inputs = ReconstructionInputs(lung_mask_pa=args.lung_mask_pa, rib_masks=args.rib_masks,
+    inputs = ReconstructionInputs(lung_mask_pa=args.lung_mask_pa, lung_mask_lateral=args.lung_mask_lateral,
+                                  rib_masks=args.rib_masks,
                                   rib_seeds=args.rib_seeds, lateral_points=args.lateral_points)
     options = ReconstructionOptions(common_spacing_mm=args.common_spacing, lateral_offset_mm=args.lateral_offset,
                                     align_views=not args.no_align_views, reduction=args.reduction,
@@ -359,7 +360,8 @@ def run_validate(args) -> int:
         lateral_points=str(truth / "lateral_points.mrk.json") if args.with_clicks else None)}
     if not args.end_to_end_only:
         runs["from true 2D inputs"] = ReconstructionInputs(
-            lung_mask_pa=str(truth / "lung_mask_pa.png"), rib_masks=str(truth / "ribs"),
+            lung_mask_pa=str(truth / "lung_mask_pa.png"), lung_mask_lateral=str(truth / "lung_mask_lateral.png"),
+            rib_masks=str(truth / "ribs"),
             lateral_points=str(truth / "lateral_points.mrk.json"))
     metrics = {"simulation": {k: v for k, v in vars(settings).items()}}
     for name, inputs in runs.items():
@@ -426,6 +428,8 @@ def _add_pair_options(parser, required=True):
 def _add_reconstruct_options(parser, inputs=True):
     if inputs:
         parser.add_argument("--lung-mask-pa", help="binary PNG lung mask that replaces PA lung segmentation")
+        parser.add_argument("--lung-mask-lateral", help="binary PNG lung field of the lateral image (optional; "
+                                                        "lets the 3D lungs reach behind the heart and diaphragm)")
         parser.add_argument("--rib-masks", help="folder of rib_<side>_<n>.png or a .seg.nrrd (replaces rib "
                                                 "segmentation)")
         parser.add_argument("--rib-seeds", help="PA rib seeds (.mrk.json or CSV row,col,label; labels L<n>/R<n>)")
@@ -522,7 +526,8 @@ def build_parser() -> argparse.ArgumentParser:
                           help="end to end with the rib seeds and lateral points a careful user clicks "
                                "(--no-with-clicks: the automatic proposals)")
     validate.add_argument("--end-to-end-only", action="store_true", help="skip the run from the true 2D inputs")
-    validate.set_defaults(common_spacing=None, lateral_offset=None, lung_mask_pa=None, rib_masks=None,
+    validate.set_defaults(common_spacing=None, lateral_offset=None, lung_mask_pa=None, lung_mask_lateral=None,
+                          rib_masks=None,
                           rib_seeds=None, lateral_points=None)
     _add_reconstruct_options(validate, inputs=False)
     validate.set_defaults(run=run_validate)

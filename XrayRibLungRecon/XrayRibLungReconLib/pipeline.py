@@ -31,6 +31,7 @@ class ReconstructionInputs:
     """Files that replace a stage's automatic result (any may be None)."""
 
     lung_mask_pa: str | None = None  # binary PNG on the PA image
+    lung_mask_lateral: str | None = None  # binary PNG on the lateral image (lets the lungs reach behind the heart)
     rib_masks: str | None = None  # folder of rib_<side>_<n>.png or a .seg.nrrd
     rib_seeds: str | None = None  # .mrk.json / .csv, labels L<n> / R<n>
     lateral_points: str | None = None  # .mrk.json / .csv, labels P<n> / A<n>
@@ -60,6 +61,7 @@ class Reconstruction:
     options: ReconstructionOptions
     lung_labels: np.ndarray | None = None  # uint8 PA image: 1 left, 2 right
     lung_contours_px: dict = field(default_factory=dict)
+    lung_mask_lateral: np.ndarray | None = None  # bool lateral image, when given
     rib_seeds: dict = field(default_factory=dict)
     rib_masks: dict = field(default_factory=dict)
     measurements: object = None  # ribs.RibMeasurements
@@ -241,8 +243,14 @@ def stage_rib_cage(result: Reconstruction, progress):
         raise GeometryError("no rib could be reconstructed in 3D: " + "; ".join(result.rib_cage.skipped.values()))
 
 
-def stage_lungs(result: Reconstruction, progress):
+def stage_lungs(result: Reconstruction, inputs: ReconstructionInputs, original_lateral: Radiograph, progress):
     from .lungs3d import LungOptions, reconstruct_lungs
+    from .radiograph import load_mask_png
+
+    if inputs.lung_mask_lateral:
+        result.lung_mask_lateral = mask_on_frame(load_mask_png(inputs.lung_mask_lateral), original_lateral,
+                                                 result.frame, f"lateral lung mask {inputs.lung_mask_lateral}")
+        result.sources["lateral lung field"] = GIVEN
 
     options = LungOptions()
     if result.options.reduction is not None:
@@ -251,7 +259,8 @@ def stage_lungs(result: Reconstruction, progress):
         options.engine = result.options.boolean_engine
     result.lungs = reconstruct_lungs(result.lung_mask, result.rib_cage.all_interior_points(), result.frame,
                                      borders=result.borders, pa_image=result.pa.pixels,
-                                     lateral_image=result.lateral.pixels, options=options, progress=progress)
+                                     lateral_image=result.lateral.pixels, options=options, progress=progress,
+                                     lateral_lung_mask=result.lung_mask_lateral)
     result.warnings += list(result.lungs.warnings)
 
 
@@ -282,7 +291,7 @@ def reconstruct(pa: Radiograph, lateral: Radiograph, inputs: ReconstructionInput
         ("rib measurements", lambda sub: stage_measurements(result)),
         ("lateral borders", lambda sub: stage_lateral_borders(result, inputs, lateral)),
         ("rib cage", lambda sub: stage_rib_cage(result, sub)),
-        ("lungs", lambda sub: stage_lungs(result, sub)),
+        ("lungs", lambda sub: stage_lungs(result, inputs, lateral, sub)),
     ]
     if options.volume:
         steps.append(("volume", lambda sub: stage_volume(result, sub)))
@@ -351,6 +360,8 @@ def write_reconstruction(result: Reconstruction, out_dir, report: bool = True) -
         return path
 
     save_mask_png(done(out / "lung_mask_pa.png"), result.lung_mask)
+    if result.lung_mask_lateral is not None:
+        save_mask_png(done(out / "lung_mask_lateral.png"), result.lung_mask_lateral)
     for name, mask in sorted(result.rib_masks.items()):
         save_mask_png(done(out / "ribs" / f"{name}.png"), mask)
     if result.rib_seeds:
