@@ -12,6 +12,7 @@ import base64
 import html
 import io
 import time
+from pathlib import Path
 
 import numpy as np
 from PIL import Image, ImageDraw
@@ -201,7 +202,8 @@ def _render_section(result) -> str:
 
 def build_report(result, metrics: dict | None = None, title: str = "Rib cage and lungs from two radiographs") -> str:
     """The report's HTML text for a ``pipeline.Reconstruction`` (and ``validate`` metrics)."""
-    sources = f"PA {html.escape(str(result.pa.source))} · lateral {html.escape(str(result.lateral.source))}"
+    names = [html.escape(Path(str(image.source)).name) for image in (result.pa, result.lateral)]
+    sources = f"PA {names[0]} · lateral {names[1]}"
     sections = [f"<h1>{html.escape(title)}</h1>",
                 f'<p class="sub">{sources} · image frame {result.frame.spacing_mm:g} mm · '
                 f"{time.strftime('%Y-%m-%d %H:%M')}</p>"]
