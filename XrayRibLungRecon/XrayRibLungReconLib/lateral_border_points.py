@@ -24,6 +24,7 @@ from scipy import ndimage
 
 from .errors import GeometryError, InputImageError
 from .geometry import check_spacing
+from .radiograph import normalized_pixels
 
 LEVEL_MM = 23.0  # typical vertical distance between consecutive ribs (vertebral level)
 OPENING_MM = 8.0  # radius that separates the lung from the subcutaneous strip
@@ -34,13 +35,7 @@ FRONT_SHARE = 0.7  # front points over the lung's upper 70 % (below, the costal 
 
 
 def _normalized(image: np.ndarray) -> np.ndarray:
-    image = np.asarray(image, dtype=np.float64)
-    if image.ndim != 2:
-        raise InputImageError(f"the lateral image must be 2D, got shape {image.shape}")
-    low, high = np.percentile(image, [0.5, 99.5])
-    if not high > low:
-        raise InputImageError("the lateral image has no contrast (it is blank)")
-    return np.clip((image - low) / (high - low), 0.0, 1.0)
+    return normalized_pixels(image, "lateral image")
 
 
 def _disk(radius_px: float) -> np.ndarray:

@@ -109,6 +109,17 @@ def normalize_view(view: str) -> str:
     raise InputImageError(f"unknown view {view!r}: use 'PA' or 'lateral'")
 
 
+def normalized_pixels(image: np.ndarray, what: str, percentiles=(0.5, 99.5)) -> np.ndarray:
+    """A 2D image mapped to [0, 1] between two percentiles (float64); blank or non-2D is an error."""
+    image = np.asarray(image, dtype=np.float64)
+    if image.ndim != 2:
+        raise InputImageError(f"the {what} must be 2D, got shape {image.shape}")
+    low, high = np.percentile(image, percentiles)
+    if not high > low:
+        raise InputImageError(f"the {what} has no contrast (it is blank)")
+    return np.clip((image - low) / (high - low), 0.0, 1.0)
+
+
 def check_pixels(pixels: np.ndarray, name: str) -> None:
     """Raise ``InputImageError`` if ``pixels`` is not a usable 2D radiograph."""
     if pixels.ndim != 2:

@@ -56,6 +56,7 @@ from scipy import ndimage
 
 from .errors import GeometryError, InputImageError, MaskError
 from .geometry import check_spacing
+from .radiograph import normalized_pixels
 
 SEED_LABEL = re.compile(r"^([LR])(\d+)$")
 NUMBER_OF_RIBS = 12
@@ -152,13 +153,7 @@ def check_seeds(seeds: dict, shape, midline_col: float) -> dict[tuple[str, int],
 # --- image features --------------------------------------------------------------------------
 
 def normalized_image(pa: np.ndarray) -> np.ndarray:
-    image = np.asarray(pa, dtype=np.float64)
-    if image.ndim != 2:
-        raise InputImageError(f"the PA image must be 2D, got shape {image.shape}")
-    low, high = np.percentile(image, [0.5, 99.5])
-    if not high > low:
-        raise InputImageError("the PA image has no contrast (it is blank)")
-    return np.clip((image - low) / (high - low), 0.0, 1.0)
+    return normalized_pixels(pa, "PA image")
 
 
 def edge_features(pa: np.ndarray, spacing_mm: float, options: RibSegmentationOptions) -> dict[str, np.ndarray]:
@@ -369,35 +364,8 @@ def _seed_candidate(features, spacing_mm, key, seed, midline, lung_mask, options
     way from the midline to the lung's side on its row) is on the lateral arc: the
     centre is at its height. A seed further in is on the posterior part, above the arc: centres
     down to ``posterior_search_levels`` rib levels lower are tried and the best path kept."""
-    sign = 1 if key[0] == "left" else -1
-    if lung_mask is None:
-        return _solve_rib(features, spacing_mm, key, seed, midline, seed[0], options)
-    half = lung_mask & ((np.arange(lung_mask.shape[1])[None, :] - midline) * sign > 0)
-    band = max(1, int(round(5.0 / spacing_mm)))
-    row = int(round(seed[0]))
-    cols = np.nonzero(half[max(0, row - band):row + band + 1].any(axis=0))[0]
-    all_cols = np.nonzero(half.any(axis=0))[0]
-    if cols.size == 0 or all_cols.size == 0:
-        return _solve_rib(features, spacing_mm, key, seed, midline, seed[0], options)
-    edge_reach = (cols.max() - midline) if sign > 0 else (midline - cols.min())
-    lateral_reach = (all_cols.max() - midline) if sign > 0 else (midline - all_cols.min())
-    if abs(seed[1] - midline) >= options.lateral_arc_share * edge_reach:
-        alone = _solve_rib(features, spacing_mm, key, seed, midline, seed[0], options)
-        if band_point is not None and band_point[0] < seed[0]:
-            # the numbered band settles which posterior band the arc joins, unless it costs the path
-            # much (then the band's number is likely wrong)
-            banded = _solve_rib(features, spacing_mm, key, seed, midline, seed[0], options, band_point=band_point)
-            if np.max(banded.start_value) >= (1 - options.band_score_loss) * np.max(alone.start_value):
-                return banded
-        return alone
-    level = LEVEL_MM / spacing_mm
-    best = None
-    for k in range(int(2 * options.posterior_search_levels) + 1):
-        candidate = _solve_rib(features, spacing_mm, key, seed, midline, seed[0] + 0.5 * k * level, options,
-                               lateral_reach_px=lateral_reach)
-        if best is None or np.max(candidate.start_value) > np.max(best.start_value):
-            best = candidate
-    return best
+    variants = _seed_variants(features, spacing_mm, key, seed, midline, lung_mask, options, band_point)
+    return max(variants, key=lambda variant: float(np.max(variant[0].start_value)) - variant[1])[0]
 
 
 def _seed_variants(features, spacing_mm, key, seed, midline, lung_mask, options, band_point=None):
