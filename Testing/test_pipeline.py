@@ -206,3 +206,30 @@ def test_demo_runs_every_stage_on_the_sample_pair(tmp_path):
                                   "lateral points": "given"}
     assert len(summary["ribs_reconstructed"]) >= 10
     assert (tmp_path / "report.html").is_file() and (tmp_path / "lungs.vtp").is_file()
+
+
+def test_a_batch_folder_holds_one_case_per_sub_folder(tmp_path, capsys):
+    case = tmp_path / "cases" / "patient1"
+    case.mkdir(parents=True)
+    (case / "pa.png").write_bytes(b"not a png")
+    (case / "lateral.png").write_bytes(b"not a png")
+    (tmp_path / "cases" / "empty").mkdir()
+    assert main(["--quiet", "reconstruct", "--batch", str(tmp_path / "cases"), "--out", str(tmp_path / "out")]) == 2
+    with open(tmp_path / "out" / "summary.csv") as handle:
+        rows = {row["case"]: row for row in csv.DictReader(handle)}
+    assert rows["patient1"]["status"] == "bad input" and "pa.png" in rows["patient1"]["reason"]
+    assert rows["empty"]["status"] == "bad input" and "one PA and one lateral" in rows["empty"]["reason"]
+
+
+@pytest.mark.reference_ct
+def test_validate_scores_every_stage_against_the_ct(reference_ct, tmp_path, capsys):
+    assert main(["--quiet", "validate", "--out", str(tmp_path), "--spacing", "1.4", "--end-to-end-only",
+                 "--no-volume"]) == 0
+    metrics = json.loads((tmp_path / "metrics.json").read_text())["end to end"]
+    assert {"lung fields (PA)", "rib masks (PA)", "rib measurements", "rib cage (3D)", "lungs (3D)"} <= set(metrics)
+    assert 0.9 < metrics["lung fields (PA)"]["scores"]["accuracy"] <= 1.0
+    assert 0.5 < metrics["lungs (3D)"]["scores"]["dice"] <= 1.0  # far from a box or a speck
+    assert metrics["rib cage (3D)"]["scores"]["ribs_scored"] >= 10
+    report = (tmp_path / "report.html").read_text()
+    assert "Scores against the CT" in report and report.count("<svg") >= 4
+    assert "rib cage (3D): mean_surface_distance_mm" in capsys.readouterr().out

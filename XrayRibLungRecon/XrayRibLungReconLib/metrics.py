@@ -30,7 +30,8 @@ def _entry(scores: dict, targets: dict | None = None, plot: dict | None = None) 
 def score_lung_fields(result, truth_mask: np.ndarray) -> dict:
     scores = mask_scores_2d(result.lung_mask, truth_mask)
     return _entry({"accuracy": scores["accuracy"], "dice": scores["dice"], "jaccard": scores["jaccard"]},
-                  {"accuracy": (">=", 0.985), "dice": (">=", 0.96)})
+                  {"accuracy": (">=", 0.985), "dice": (">=", 0.96)},
+                  {"title": "PA lung fields: Dice", "values": {"Dice": scores["dice"]}, "target": 0.96})
 
 
 def score_rib_masks(result, truth_masks: dict, lung_field: np.ndarray) -> dict:
@@ -64,7 +65,10 @@ def score_measurements(result, truth_masks: dict) -> dict:
         "R_mean_error_pct": 100 * float(np.mean(r)) if r else float("nan"),
     }
     return _entry(scores, {"rbar_error_pct": ("<=", 5.0), "Sr_mean_error_pct": ("<=", 10.0),
-                           "R_mean_error_pct": ("<=", 10.0)})
+                           "R_mean_error_pct": ("<=", 10.0)},
+                  {"title": "Rib measurement errors (%)", "values": {"Sr": scores["Sr_mean_error_pct"],
+                                                                    "R": scores["R_mean_error_pct"]},
+                   "target": 10.0, "higher_is_better": False, "unit": " %"})
 
 
 def border_distance_mm(curve, truth_curve, spacing_mm: float) -> float:
@@ -84,7 +88,9 @@ def score_lateral_borders(result, truth_points: dict) -> dict:
     truth = lateral_borders(truth_points, result.frame.lateral_shape)
     scores = {f"{name}_border_mean_mm": border_distance_mm(result.borders[name], truth[name], result.frame.spacing_mm)
               for name in ("rear", "front") if name in result.borders and name in truth}
-    return _entry(scores, {k: ("<=", 6.0) for k in scores})  # the target of automatic border points
+    return _entry(scores, {k: ("<=", 6.0) for k in scores},  # the target of automatic border points
+                  {"title": "Automatic lateral borders: mean distance (mm)", "values": scores, "target": 6.0,
+                   "higher_is_better": False, "unit": " mm"})
 
 
 def score_rib_cage(result, ribs_3d: np.ndarray, voxel_mm: float) -> dict:
@@ -145,7 +151,8 @@ def score_clipping(result, lungs_3d: np.ndarray, voxel_mm: float) -> dict:
     truth = truth[: shape[0], : shape[1], : shape[2]]
     scores = {"inside_ct_lungs": float((inside & truth).sum() / max(inside.sum(), 1)),
               "ct_lungs_covered": float((inside & truth).sum() / max(truth.sum(), 1))}
-    return _entry(scores, {"inside_ct_lungs": (">=", 0.85), "ct_lungs_covered": (">=", 0.80)})
+    return _entry(scores, {"inside_ct_lungs": (">=", 0.85), "ct_lungs_covered": (">=", 0.80)},
+                  {"title": "Clipped volume vs the CT lungs", "values": scores, "target": 0.80})
 
 
 def score_reconstruction(result, simulation, end_to_end: bool = True) -> dict:
