@@ -100,7 +100,8 @@ def reconstructed(tmp_path_factory):
 
 def test_reconstruct_writes_every_output_of_the_contract(reconstructed):
     for name in ("lung_mask_pa.png", "lung_mask_lateral.png", "measurements.json", "lateral_borders.json",
-                 "ribs.vtp", "lungs.vtp", "volume.nrrd", "volume_clipped.nrrd", "summary.json", "report.html", "scene.mrb"):
+                 "ribs.vtp", "lungs.vtp", "volume.nrrd", "volume_clipped.nrrd", "summary.json", "report.html",
+                 "scene.mrb"):
         assert (reconstructed / name).is_file(), name
     assert sorted(p.name for p in (reconstructed / "ribs").glob("rib_*.png"))
     summary = json.loads((reconstructed / "summary.json").read_text())
