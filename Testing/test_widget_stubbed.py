@@ -111,3 +111,30 @@ def test_border_points_get_the_next_label(entry_module):
     assert entry_module._nextBorderLabel([]) == "P1"
     assert entry_module._nextBorderLabel(["P1", "P2", "P4"]) == "P3"
     assert entry_module._nextBorderLabel([f"P{n}" for n in range(1, 13)]) == "A"
+
+
+def test_the_contrast_aid_follows_the_cursor_only_over_the_lateral_view(widget):
+    p = widget._parameterNode
+    _, lateral, frame = widget.logic.loadRadiographPair(SAMPLE / "XrayRibLungRecon-PA.nrrd",
+                                                        SAMPLE / "XrayRibLungRecon-Lateral.nrrd")
+    p.lateralVolume = lateral
+    centre = list(frame.lateral_pixel_to_ras(200, 300))
+
+    class Crosshair:  # stands in for vtkMRMLCrosshairNode's cursor queries
+        def __init__(self, view, valid=True):
+            self.view, self.valid = view, valid
+
+        def GetCursorPositionRAS(self, position):
+            position[:] = centre
+            return self.valid
+
+        def GetCursorPositionXYZ(self, xyz):
+            return types.SimpleNamespace(GetName=lambda: self.view) if self.view else None
+
+    widget.onCursorMoved(Crosshair("Red"), None)
+    widget.onCursorMoved(Crosshair(None, valid=False), None)
+    assert widget._contrastNode is None  # not over the lateral view: nothing shown
+    widget.onCursorMoved(Crosshair("Yellow"), None)
+    assert widget._contrastNode is not None and widget._contrastNode.GetName() == "Local contrast"
+    p.localContrast = False
+    widget.onCursorMoved(Crosshair("Yellow"), None)  # switched off: hidden, no error

@@ -597,9 +597,11 @@ class XrayRibLungReconWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
             self._hideLocalContrast()
             return
         position = [0.0, 0.0, 0.0]
-        sliceNode = caller.GetCursorPositionRAS(position) and caller.GetCursorPositionXYZ([0.0, 0.0, 0.0])
+        if not caller.GetCursorPositionRAS(position):
+            return  # the cursor is not over a view
+        sliceNode = caller.GetCursorPositionXYZ([0.0, 0.0, 0.0])
         if sliceNode is None or sliceNode.GetName() != "Yellow":
-            return
+            return  # the aid is for the lateral image, shown in the sagittal (Yellow) view
         self._contrastCentre = position
         self._contrastTimer.start()
 
