@@ -138,3 +138,18 @@ def test_the_contrast_aid_follows_the_cursor_only_over_the_lateral_view(widget):
     assert widget._contrastNode is not None and widget._contrastNode.GetName() == "Local contrast"
     p.localContrast = False
     widget.onCursorMoved(Crosshair("Yellow"), None)  # switched off: hidden, no error
+
+
+def test_the_automatic_proposals_through_the_buttons(widget):
+    p = widget._parameterNode
+    pa, lateral, _ = widget.logic.loadRadiographPair(SAMPLE / "XrayRibLungRecon-PA.nrrd",
+                                                     SAMPLE / "XrayRibLungRecon-Lateral.nrrd")
+    p.paVolume, p.lateralVolume = pa, lateral
+    widget.onSegmentLungsButton()
+    widget.onProposeSeedsButton()
+    assert p.ribSeeds is not None and p.ribSeeds.GetNumberOfControlPoints() > 0
+    widget.onSegmentRibsButton()
+    assert p.ribSegmentation is not None and p.ribSegmentation.GetSegmentation().GetNumberOfSegments() > 0
+    widget.onProposePointsButton()
+    assert p.lateralPoints is not None and p.rearBorder is not None and p.frontBorder is not None
+    assert widget.errors == []
