@@ -27,7 +27,7 @@ class Progress:
     """A ``progress(fraction, message)`` callable: a tqdm bar on a terminal, log lines otherwise."""
 
     def __init__(self, title: str, quiet: bool = False):
-        self.title, self.quiet, self.bar = title, quiet, None
+        self.title, self.quiet, self.bar, self.last = title, quiet, None, None
         if not quiet and sys.stderr.isatty():
             from tqdm import tqdm
 
@@ -38,8 +38,11 @@ class Progress:
             self.bar.n = round(100 * fraction)
             self.bar.set_postfix_str(message)
             self.bar.refresh()
-        elif not self.quiet:
-            logger.info("%s: %3.0f%% %s", self.title, 100 * fraction, message)
+        elif not self.quiet:  # a log line per stage, and per tenth of the way within a long one
+            key = (message.split(":", 1)[0], int(10 * fraction))
+            if key != self.last:
+                self.last = key
+                logger.info("%s: %3.0f%% %s", self.title, 100 * fraction, message)
 
     def close(self) -> None:
         if self.bar is not None:
