@@ -204,7 +204,7 @@ def test_demo_runs_every_stage_on_the_sample_pair(tmp_path):
     assert main(["--quiet", "demo", "--out", str(tmp_path), "--no-volume"]) == 0
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["sources"] == {"lung fields": "automatic", "rib seeds": "given", "rib masks": "automatic",
-                                  "lateral points": "given"}
+                                  "lateral points": "given", "lateral lung field": "automatic"}
     assert len(summary["ribs_reconstructed"]) >= 10
     assert (tmp_path / "report.html").is_file() and (tmp_path / "lungs.vtp").is_file()
 

@@ -24,6 +24,7 @@ set(MODULE_PYTHON_SCRIPTS
   XrayRibLungReconLib/headless.py
   XrayRibLungReconLib/rib_segmentation.py
   XrayRibLungReconLib/lateral_border_points.py
+  XrayRibLungReconLib/lateral_lung_field.py
   XrayRibLungReconLib/rib_cage.py
   XrayRibLungReconLib/lungs3d.py
   XrayRibLungReconLib/volume_recon.py

@@ -407,8 +407,9 @@ class XrayRibLungReconLogic(ScriptedLoadableModuleLogic):
 
     # --- stage 5: the 3D lungs ------------------------------------------------------------
     def reconstructLungs(self, lungSegmentationNode, paNode, lateralNode, interiorNode, lateralPointsNode=None,
-                         reduction=None, leftModelNode=None, rightModelNode=None):
-        """Lungs carved from the rib cage interior by the extruded PA lung fields, refined.
+                         reduction=None, leftModelNode=None, rightModelNode=None, lateralLungField=True):
+        """Lungs carved from the rib cage interior by the extruded PA lung fields (and, with
+        ``lateralLungField``, the lateral lung field segmented automatically), refined.
         Returns ``(leftModelNode, rightModelNode, LungModels)``; ``refineLungs`` then moves the slider."""
         from .lateral_borders import lateral_borders
         from .lungs3d import LungOptions, LungRefiner, reconstruct_lungs
@@ -424,10 +425,12 @@ class XrayRibLungReconLogic(ScriptedLoadableModuleLogic):
         options = LungOptions()
         if reduction is not None:
             options.reduction = float(reduction)
+        lateralPixels = mrml.radiographFromVolumeNode(lateralNode, LATERAL).pixels
+        lateralField = self._lateralLungField(lateralPixels, frame, mask) if lateralLungField else None
         lungs = reconstruct_lungs(mask, mrml.modelNodeToPoints(interiorNode), frame, borders=borders,
                                   pa_image=mrml.radiographFromVolumeNode(paNode, PA).pixels,
-                                  lateral_image=mrml.radiographFromVolumeNode(lateralNode, LATERAL).pixels,
-                                  options=options, progress=self._progress)
+                                  lateral_image=lateralPixels, options=options, progress=self._progress,
+                                  lateral_lung_mask=lateralField)
         for warning in lungs.warnings:
             self._log(warning, logging.WARNING)
         scene = paNode.GetScene()
@@ -441,6 +444,15 @@ class XrayRibLungReconLogic(ScriptedLoadableModuleLogic):
         for side, volume in lungs.volumes_ml.items():
             self._log(f"{side.capitalize()} lung: {volume:.0f} mL")
         return leftModelNode, rightModelNode, lungs
+
+    def _lateralLungField(self, lateralPixels, frame, paMask):
+        from .lateral_lung_field import segment_lateral_lung_field
+
+        try:
+            return segment_lateral_lung_field(lateralPixels, frame.spacing_mm, paMask, frame)
+        except ValueError as exc:  # the lungs are still built, from the PA fields alone
+            self._log(f"No lateral lung field ({exc}): the lungs use the PA lung fields alone", logging.WARNING)
+            return None
 
     def refineLungs(self, reduction: float):
         """The slider path: decimate + subdivide the cached intersections again at ``reduction`` and

@@ -46,6 +46,7 @@ class ReconstructionOptions:
     align_views: bool = True  # estimate the lateral offset and scale (view_alignment.py) unless given
     reduction: float | None = None  # lung refinement polygon reduction fraction
     volume: bool = True  # run step 6 (volume reconstruction and clipping)
+    lateral_lung_field: bool = True  # segment the lateral lung field (it lets the lungs reach behind the heart)
     voxel_mm: float = 1.0
     volume_method: str | None = None
     boolean_engine: str | None = None
@@ -251,6 +252,16 @@ def stage_lungs(result: Reconstruction, inputs: ReconstructionInputs, original_l
         result.lung_mask_lateral = mask_on_frame(load_mask_png(inputs.lung_mask_lateral), original_lateral,
                                                  result.frame, f"lateral lung mask {inputs.lung_mask_lateral}")
         result.sources["lateral lung field"] = GIVEN
+    elif result.options.lateral_lung_field:
+        from .errors import XrayReconError
+        from .lateral_lung_field import segment_lateral_lung_field
+
+        try:
+            result.lung_mask_lateral = segment_lateral_lung_field(result.lateral.pixels, result.frame.spacing_mm,
+                                                                  result.lung_mask, result.frame)
+            result.sources["lateral lung field"] = AUTOMATIC
+        except XrayReconError as exc:  # the lungs are still built, from the PA fields alone
+            result.warnings.append(f"no lateral lung field ({exc}): the 3D lungs use the PA lung fields alone")
 
     options = LungOptions()
     if result.options.reduction is not None:
