@@ -34,6 +34,9 @@ def two_lung_mask():
     return disk_mask(FRAME.pa_shape, (50, 35), 15) | disk_mask(FRAME.pa_shape, (50, 85), 15)
 
 
+NO_PRIORS = dict(heart_depth_fraction=0.0, posterior_medial_mm=0.0, posterior_down_fraction=0.0)  # plain support
+
+
 def cage_points():
     """A box-shaped rib cage (RAS mm) around both disks: R -230..-10, A -180..-20, S -170..-30."""
     return box_points((-230.0, -180.0, -170.0), (-10.0, -20.0, -30.0), 5)
@@ -120,7 +123,7 @@ def test_split_puts_the_patients_left_lung_on_the_images_right():
 @pytest.mark.parametrize("method", ["plain", "support"])
 def test_reconstruct_lungs_gives_two_closed_lungs_of_the_right_size(method, tmp_path):
     models = lungs3d.reconstruct_lungs(two_lung_mask(), cage_points(), FRAME,
-                                       options=lungs3d.LungOptions(method=method))
+                                       options=lungs3d.LungOptions(method=method, **NO_PRIORS))
     cylinder_ml = np.pi * (15 * S) ** 2 * 160.0 / 1000.0  # disk extruded over the cage depth (A -180..-20)
     for side in lungs3d.SIDES:
         assert lungs3d.is_watertight(models.meshes[side])
@@ -136,6 +139,61 @@ def test_reconstruct_lungs_gives_two_closed_lungs_of_the_right_size(method, tmp_
     path = tmp_path / "lungs.vtp"
     lungs3d.write_lungs_vtp(path, models)
     assert path.stat().st_size > 1000
+
+
+def notched_field():
+    """PA field of the patient's left lung (image's right half) with a cardiac notch on its medial side."""
+    field = np.zeros(FRAME.pa_shape, bool)
+    field[20:70, 65:100] = True
+    field[40:65, 65:80] = False  # the notch: the heart's border is further lateral low down
+    return field
+
+
+def test_medial_as_drawn_keeps_the_notch_and_the_lateral_hull():
+    field = notched_field()
+    field[30:40, 100:103] = True  # a lateral bump: the hull fills below it on the lateral side
+    hull = lungs3d.convex_hull_image(field)
+    kept = lungs3d.medial_as_drawn(field, hull, "left")
+    assert not kept[52, 70]  # the notch stays open
+    assert kept[45, 101]  # lateral fill kept
+    assert hull[52, 70]
+    mirrored = lungs3d.medial_as_drawn(field[:, ::-1], hull[:, ::-1], "right")
+    assert np.array_equal(mirrored, kept[:, ::-1])
+
+
+def test_continue_down_stops_at_the_bottom_row():
+    region = disk_mask(FRAME.pa_shape, (50, 35), 10)
+    down = lungs3d.continue_down(region, bottom_row=70)
+    assert down[70, 35] and not down[71, 35]
+    assert lungs3d.continue_down(region)[99, 35]
+
+
+def test_anterior_part_is_the_front_fraction_of_each_line():
+    cage = np.zeros((2, 2, 10), bool)
+    cage[:, :, 2:8] = True  # 6 voxels deep
+    front = lungs3d.anterior_part(cage, 0.5)
+    assert front[0, 0].tolist() == [False, False, True, True, True, False, False, False, False, False]
+
+
+def _mask_of(models, side):
+    grid = lungs3d.work_grid(FRAME, 2.0)
+    return lungs3d.voxelize_mesh(models.meshes[side], grid.shape, grid.voxel_mm)
+
+
+def test_priors_carve_the_heart_in_front_and_reach_down_at_the_back():
+    right = disk_mask(FRAME.pa_shape, (50, 35), 15)
+    pa = right | notched_field()
+    plain = lungs3d.reconstruct_lungs(pa, cage_points(), FRAME, options=lungs3d.LungOptions(**NO_PRIORS))
+    priors = lungs3d.reconstruct_lungs(pa, cage_points(), FRAME)
+    # grid index (i: S down, j: R down, k: A down) of 2 mm voxels = PA px here; cage k 10..90 (A -20..-180)
+    p, q = _mask_of(plain, "left"), _mask_of(priors, "left")
+    assert p[52, 72, 25] and not q[52, 72, 25]  # notch, front: the heart
+    assert q[52, 72, 75]  # notch, back: lung behind the heart
+    assert not p[74, 85, 75] and q[74, 85, 75]  # below the field (bottom row 69) at the back: the recess
+    assert not q[74, 85, 25] and not q[81, 85, 75]  # not in front, not beyond 15 mm below the field
+    p, q = _mask_of(plain, "right"), _mask_of(priors, "right")
+    assert not p[50, 53, 75] and q[50, 53, 75]  # medial band at the back (field edge at column 50)
+    assert not q[50, 53, 25]  # not in front
 
 
 def test_lateral_field_carves_the_support():
@@ -165,6 +223,12 @@ def test_bad_options_and_lateral_mask_are_named():
         lungs3d.LungOptions(method="magic")
     with pytest.raises(GeometryError, match="reduction"):
         lungs3d.LungOptions(reduction=1.5)
+    with pytest.raises(GeometryError, match="heart_depth_fraction"):
+        lungs3d.LungOptions(heart_depth_fraction=2.0)
+    with pytest.raises(GeometryError, match="heart_sides"):
+        lungs3d.LungOptions(heart_sides=("middle",))
+    with pytest.raises(GeometryError, match="bottom_margin_mm"):
+        lungs3d.LungOptions(bottom_margin_mm=-1.0)
     with pytest.raises(MaskError, match="lateral lung mask"):
         lungs3d.reconstruct_lungs(two_lung_mask(), cage_points(), FRAME, lateral_lung_mask=np.ones((5, 5), bool))
 

@@ -9,7 +9,8 @@ Inputs per case:
   (``lung_mask_pa_any``, any lung on the ray) -- the issue's reference figure;
 - ``plain/field``: the paper's construction from the true PA lung field (``lung_mask_pa``,
   what a radiologist draws: stops at the heart and the diaphragm);
-- ``support/field``: beyond the paper, convex fields inside the cage;
+- ``support/field``: beyond the paper, convex fields inside the cage with the anatomical priors of
+  ``LungOptions`` (heart's notch in front, posterior recess below the field, paravertebral band);
 - ``support/field+lat``: the same with the true lateral lung field (``lung_mask_lateral``);
 - ``plain/field+lat``: the paper's construction cut by the lateral field as well;
 - ``e2e/...``: end to end from the images: lung fields by ``segment_lung_fields``, ribs by
@@ -21,10 +22,11 @@ voxels of the true 3D ribs instead (a dev stand-in: the hull of the true ribs).
 
 Scores per stage (intersection = the paper's Boolean result, final = refined output):
 Dice and Jaccard with the CT's lungs (both lungs, mean of left/right), mean and 95 %
-surface distance (mm), volume error (%). Then: the Boolean engines (manifold3d vs VTK:
-time, success, watertight result, Dice), the refinement reduction sweep that sets the
-default (the reduction with the best mean Dice over all cases and support inputs), and the
-slider update time (decimation + Loop subdivision, both lungs, median of 15).
+surface distance (mm), volume error (%); for the support inputs, where the mean distance
+comes from (``distance_by_region``: height x medial/lateral, mean mm and share). Then:
+the Boolean engines (manifold3d vs VTK: time, success, watertight result, Dice), the
+refinement reduction sweep that sets the default (the reduction with the best mean Dice over
+all cases and support inputs), and the slider update time (decimation + Loop subdivision, both lungs, median of 15).
 """
 
 import argparse
@@ -60,6 +62,37 @@ def lung_scores(meshes: dict, sim) -> dict:
     return {"dice": np.mean([s["dice"] for s in per]), "jaccard": np.mean([s["jaccard"] for s in per]),
             "msd": np.mean([s["mean_surface_distance_mm"] for s in per]),
             "hd95": np.mean([s["hausdorff95_mm"] for s in per]), "vol_err": 100.0 * (pred / truth - 1.0)}
+
+
+def distance_by_region(meshes: dict, sim) -> str:
+    """Where the mean surface distance comes from: per lung, the mean distance (mm) of the prediction's and
+    the truth's surface points to the other surface, split by height (base < 20 % of the truth's height <
+    mid < 80 % < apex) and medial/lateral of the truth's centre, each with its share (%) of the sum."""
+    from scipy.spatial import cKDTree
+
+    from XrayRibLungReconLib.scores import mask_surface_points, mesh_surface_points
+
+    v = sim.meta["labels_3d"]["voxel_mm"]
+    parts = []
+    for side in lungs3d.SIDES:
+        truth = mask_surface_points(sim.lungs_3d == lungs3d.LUNG_LABELS[side], v)
+        pred = mesh_surface_points(meshes[side], 0.5)
+        low, high = truth[:, 2].min(), truth[:, 2].max()
+        centre = truth[:, 0].mean()
+        for name, pts, other in (("pred", pred, truth), ("truth", truth, pred)):
+            dist = cKDTree(other).query(pts)[0]
+            height = (pts[:, 2] - low) / (high - low)
+            lateral = pts[:, 0] < centre if side == "left" else pts[:, 0] > centre
+            cells = []
+            for hname, hsel in (("base", height < 0.2), ("mid", (height >= 0.2) & (height < 0.8)),
+                                ("apex", height >= 0.8)):
+                for mname, msel in (("med", ~lateral), ("lat", lateral)):
+                    sel = hsel & msel
+                    if sel.any():
+                        share = 100 * dist[sel].sum() / dist.sum()
+                        cells.append(f"{hname}/{mname} {dist[sel].mean():4.1f}({share:2.0f}%)")
+            parts.append(f"{'':>16}   {side:>5} {name:>5}->other mean {dist.mean():4.1f}: {'  '.join(cells)}")
+    return "\n".join(parts)
 
 
 def row(case, inputs, stage, scores, seconds="") -> str:
@@ -193,6 +226,8 @@ def main() -> None:
                 results.append(row(case, inputs, "support", lung_scores(models.stages["support"], sim),
                                    f"{timing['support']:.2f}"))
             results.append(row(case, inputs, "final", lung_scores(models.meshes, sim), f"{timing['total']:.2f}"))
+            if inputs in ("support/field", "support/field+lat"):
+                results.append(distance_by_region(models.meshes, sim))
             if models.warnings:
                 results.append(f"{'':>16} warnings: {'; '.join(models.warnings)}")
             if method == "support" and not inputs.startswith(("stand-in", "e2e")):
