@@ -428,6 +428,13 @@ def _add_pair_options(parser, required=True):
     parser.add_argument("--invert", action="store_true", help="the images store the lungs bright")
 
 
+def _add_ct_options(parser):
+    parser.add_argument("--ct", help="CT volume in HU (default: the reference CT)")
+    parser.add_argument("--labels", help="label volume of --ct (TotalSegmentator label values)")
+    parser.add_argument("--structures", help="CSV (id, structure) naming the labels of --labels")
+    parser.add_argument("--ct-wheel", help="an already downloaded diffdrr-0.6.1 wheel (offline use)")
+
+
 def _add_reconstruct_options(parser, inputs=True):
     if inputs:
         parser.add_argument("--lung-mask-pa", help="binary PNG lung mask that replaces PA lung segmentation")
@@ -459,10 +466,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     simulate = commands.add_parser("simulate", help="simulated PA + lateral radiographs from a CT, with truth")
     simulate.add_argument("--out", required=True, help="output folder")
-    simulate.add_argument("--ct", help="CT volume in HU (default: the reference CT)")
-    simulate.add_argument("--labels", help="label volume of --ct (TotalSegmentator label values)")
-    simulate.add_argument("--structures", help="CSV (id, structure) naming the labels of --labels")
-    simulate.add_argument("--ct-wheel", help="an already downloaded diffdrr-0.6.1 wheel (offline use)")
+    _add_ct_options(simulate)
     simulate.add_argument("--spacing", type=float, default=Defaults.spacing_mm, help="detector pixel spacing (mm)")
     simulate.add_argument("--rotation", type=float, default=0.0,
                           help="patient rotation about the vertical axis (degrees, + turns the left side forward)")
@@ -517,10 +521,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     validate = commands.add_parser("validate", help="simulate, reconstruct and score every stage against the CT")
     validate.add_argument("--out", required=True, help="output folder")
-    validate.add_argument("--ct", help="CT volume in HU (default: the reference CT)")
-    validate.add_argument("--labels", help="label volume of --ct")
-    validate.add_argument("--structures", help="CSV (id, structure) naming the labels of --labels")
-    validate.add_argument("--ct-wheel", help="an already downloaded diffdrr-0.6.1 wheel (offline use)")
+    _add_ct_options(validate)
     validate.add_argument("--spacing", type=float, help="detector pixel spacing (mm) of the simulated pair")
     validate.add_argument("--rotation", type=float, default=0.0, help="patient rotation (degrees)")
     validate.add_argument("--noise", type=float, default=0.0, help="Gaussian noise std, fraction of the range")
