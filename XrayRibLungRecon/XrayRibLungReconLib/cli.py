@@ -212,7 +212,7 @@ def _inputs_and_options(args):
     return inputs, options
 
 
-def reconstruct_case(args, out: Path, metrics_from=None):
+def reconstruct_case(args, out: Path):
     """Run the pipeline for the pair of ``args`` into ``out``; return the ``Reconstruction``."""
     from .pipeline import reconstruct, write_reconstruction
 
@@ -223,7 +223,7 @@ def reconstruct_case(args, out: Path, metrics_from=None):
         result = reconstruct(pa, lateral, inputs, options, progress, log=logger.debug)
     finally:
         progress.close()
-    write_reconstruction(result, out, report=metrics_from is None)
+    write_reconstruction(result, out)
     if getattr(args, "scene", None):
         from .scene import write_scene
 

@@ -38,6 +38,18 @@ INSET_MM = 4.0  # the lung's edge lies this far inside the cage's outer border (
 APEX_RADIUS_MM = 30.0  # the upper field is opened by a disk of this radius: the apex is round, not square
 
 
+def segment_lateral_lung_field_or_none(lateral: np.ndarray, spacing_mm: float, pa_lung_mask=None, frame=None,
+                                       warn=None) -> np.ndarray | None:
+    """``segment_lateral_lung_field``, or None (``warn`` is told why) when the field cannot be found:
+    the 3D lungs are then built from the PA lung fields alone."""
+    try:
+        return segment_lateral_lung_field(lateral, spacing_mm, pa_lung_mask, frame)
+    except ValueError as exc:
+        if warn is not None:
+            warn(f"no lateral lung field ({exc}): the 3D lungs use the PA lung fields alone")
+        return None
+
+
 def segment_lateral_lung_field(lateral: np.ndarray, spacing_mm: float, pa_lung_mask: np.ndarray | None = None,
                                frame=None) -> np.ndarray:
     """The lateral lung field (bool, lateral image shape).

@@ -273,10 +273,7 @@ class XrayRibLungReconLogic(ScriptedLoadableModuleLogic):
                                   "rib_left_<n> or rib_right_<n>")
         spacing = float(min(paNode.GetSpacing()[:2]))
         result = measure_ribs(masks, spacing)
-        rows = [{"rib": name, "Sr_mm": rib.bone_radius_px * spacing, "R_mm": rib.rib_radius_px * spacing,
-                 "lateral_row_px": rib.outermost_px[0], "lateral_col_px": rib.outermost_px[1]}
-                for name, rib in result.ribs.items()]
-        tableNode = mrml.tableFromRows(rows, paNode.GetScene(), "Rib measurements", tableNode)
+        tableNode = mrml.tableFromRows(ribTableRows(result), paNode.GetScene(), "Rib measurements", tableNode)
         if result.spacings_px:
             tableNode.SetAttribute("XrayRibLungRecon.rbarMm", f"{result.rbar_mm:.3f}")
         for name, reason in result.skipped.items():
@@ -288,13 +285,11 @@ class XrayRibLungReconLogic(ScriptedLoadableModuleLogic):
         """B-spline rear and front borders through the points of ``pointsNode`` (labels ``P<n>``
         and ``A``/``A<n>``, placed on the lateral image) as two locked curve nodes.
         Returns ``(rearCurveNode, frontCurveNode, curves)``."""
-        from .lateral_borders import lateral_borders
 
         frame = mrml.imageFrameFromNode(lateralNode) if lateralNode is not None else None
         if frame is None:
             raise InputImageError("place the PA and lateral images in the image frame first")
-        points = mrml.markupsNodeToPoints(pointsNode, frame, LATERAL)
-        curves = lateral_borders(points, frame.lateral_shape)
+        curves = self._lateralBorders(pointsNode, lateralNode)
         scene = lateralNode.GetScene()
         rearCurveNode = mrml.curveToMarkupsNode(curves["rear"].ras(frame), scene, "Rear border", rearCurveNode)
         frontCurveNode = mrml.curveToMarkupsNode(curves["front"].ras(frame), scene, "Front border", frontCurveNode)
@@ -337,9 +332,7 @@ class XrayRibLungReconLogic(ScriptedLoadableModuleLogic):
 
         frame = self._frameOf(lateralNode, LATERAL)
         lateral = mrml.radiographFromVolumeNode(lateralNode, LATERAL)
-        rows = None
-        if ribMeasurements is not None:
-            rows = {name: rib.outermost_px[0] for name, rib in ribMeasurements.ribs.items()}
+        rows = ribMeasurements.outermost_rows() if ribMeasurements is not None else None
         points = propose_lateral_points_or_ladder(lateral.pixels, frame.spacing_mm, rows,
                                                   warn=lambda message: self._log(message, logging.WARNING))
         pointsNode = mrml.pointsToMarkupsNode(points, frame, LATERAL, lateralNode.GetScene(), "Lateral points",
@@ -379,7 +372,6 @@ class XrayRibLungReconLogic(ScriptedLoadableModuleLogic):
         """Half-torus rib templates fitted to the rib segments and the lateral borders: a model node
         of all ribs (cell array ``rib``) and a model node of the interior points the lung stage uses.
         Returns ``(modelNode, interiorNode, RibCage)``."""
-        from .lateral_borders import lateral_borders
         from .rib_cage import reconstruct_rib_cage
         from .ribs import RIB_NAME, measure_ribs
 
@@ -390,8 +382,7 @@ class XrayRibLungReconLogic(ScriptedLoadableModuleLogic):
             raise InputImageError(f"segmentation '{ribSegmentationNode.GetName()}' has no non-empty rib segment "
                                   "(rib_left_<n> / rib_right_<n>)")
         measurements = measure_ribs(masks, frame.spacing_mm)
-        borders = lateral_borders(mrml.markupsNodeToPoints(lateralPointsNode, self._frameOf(lateralNode, LATERAL),
-                                                           LATERAL), frame.lateral_shape)
+        borders = self._lateralBorders(lateralPointsNode, lateralNode)
         cage = reconstruct_rib_cage(masks, measurements, borders, frame, progress=self._progress)
         for name, reason in cage.skipped.items():
             self._log(f"{name} has no 3D model: {reason}", logging.WARNING)
@@ -411,7 +402,6 @@ class XrayRibLungReconLogic(ScriptedLoadableModuleLogic):
         """Lungs carved from the rib cage interior by the extruded PA lung fields (and, with
         ``lateralLungField``, the lateral lung field segmented automatically), refined.
         Returns ``(leftModelNode, rightModelNode, LungModels)``; ``refineLungs`` then moves the slider."""
-        from .lateral_borders import lateral_borders
         from .lungs3d import LungOptions, LungRefiner, reconstruct_lungs
 
         frame = self._frameOf(paNode, PA)
@@ -420,8 +410,7 @@ class XrayRibLungReconLogic(ScriptedLoadableModuleLogic):
             raise InputImageError("the lung segmentation is empty: segment the lung fields first")
         borders = None
         if lateralPointsNode is not None:
-            borders = lateral_borders(mrml.markupsNodeToPoints(lateralPointsNode, self._frameOf(lateralNode, LATERAL),
-                                                               LATERAL), frame.lateral_shape)
+            borders = self._lateralBorders(lateralPointsNode, lateralNode)
         options = LungOptions()
         if reduction is not None:
             options.reduction = float(reduction)
@@ -446,13 +435,10 @@ class XrayRibLungReconLogic(ScriptedLoadableModuleLogic):
         return leftModelNode, rightModelNode, lungs
 
     def _lateralLungField(self, lateralPixels, frame, paMask):
-        from .lateral_lung_field import segment_lateral_lung_field
+        from .lateral_lung_field import segment_lateral_lung_field_or_none
 
-        try:
-            return segment_lateral_lung_field(lateralPixels, frame.spacing_mm, paMask, frame)
-        except ValueError as exc:  # the lungs are still built, from the PA fields alone
-            self._log(f"No lateral lung field ({exc}): the lungs use the PA lung fields alone", logging.WARNING)
-            return None
+        return segment_lateral_lung_field_or_none(lateralPixels, frame.spacing_mm, paMask, frame,
+                                                  warn=lambda message: self._log(message, logging.WARNING))
 
     def refineLungs(self, reduction: float):
         """The slider path: decimate + subdivide the cached intersections again at ``reduction`` and
@@ -509,6 +495,13 @@ class XrayRibLungReconLogic(ScriptedLoadableModuleLogic):
                                   f"not the {view} image")
         return frame
 
+    def _lateralBorders(self, pointsNode, lateralNode) -> dict:
+        """The rear and front ``BorderCurve`` through the points of ``pointsNode`` on the lateral image."""
+        from .lateral_borders import lateral_borders
+
+        frame = self._frameOf(lateralNode, LATERAL)
+        return lateral_borders(mrml.markupsNodeToPoints(pointsNode, frame, LATERAL), frame.lateral_shape)
+
     @staticmethod
     def _lungMask(lungSegmentationNode, paNode):
         if lungSegmentationNode is None:
@@ -522,6 +515,14 @@ class XrayRibLungReconLogic(ScriptedLoadableModuleLogic):
     def imageFrameFromNode(node) -> ImageFrame | None:
         """The ``ImageFrame`` stored on a placed volume node, or ``None``."""
         return mrml.imageFrameFromNode(node)
+
+
+def ribTableRows(measurements) -> list[dict]:
+    """One table row per measured rib: Sr and R (mm) and the lateral-most pixel (row, col)."""
+    s = measurements.spacing_mm
+    return [{"rib": name, "Sr_mm": rib.bone_radius_px * s, "R_mm": rib.rib_radius_px * s,
+             "lateral_row_px": rib.outermost_px[0], "lateral_col_px": rib.outermost_px[1]}
+            for name, rib in measurements.ribs.items()]
 
 
 def _stem(path) -> str:

@@ -226,9 +226,9 @@ def stage_lateral_borders(result: Reconstruction, inputs: ReconstructionInputs, 
     else:
         from .lateral_border_points import propose_lateral_points_or_ladder
 
-        rows = {name: rib.outermost_px[0] for name, rib in result.measurements.ribs.items()}
         result.lateral_points = propose_lateral_points_or_ladder(result.lateral.pixels, result.frame.spacing_mm,
-                                                                 rows, warn=result.warnings.append)
+                                                                 result.measurements.outermost_rows(),
+                                                                 warn=result.warnings.append)
         result.sources["lateral points"] = AUTOMATIC
     result.borders = lateral_borders(result.lateral_points, result.frame.lateral_shape)
 
@@ -253,15 +253,12 @@ def stage_lungs(result: Reconstruction, inputs: ReconstructionInputs, original_l
                                                  result.frame, f"lateral lung mask {inputs.lung_mask_lateral}")
         result.sources["lateral lung field"] = GIVEN
     elif result.options.lateral_lung_field:
-        from .errors import XrayReconError
-        from .lateral_lung_field import segment_lateral_lung_field
+        from .lateral_lung_field import segment_lateral_lung_field_or_none
 
-        try:
-            result.lung_mask_lateral = segment_lateral_lung_field(result.lateral.pixels, result.frame.spacing_mm,
-                                                                  result.lung_mask, result.frame)
+        result.lung_mask_lateral = segment_lateral_lung_field_or_none(
+            result.lateral.pixels, result.frame.spacing_mm, result.lung_mask, result.frame, warn=result.warnings.append)
+        if result.lung_mask_lateral is not None:
             result.sources["lateral lung field"] = AUTOMATIC
-        except XrayReconError as exc:  # the lungs are still built, from the PA fields alone
-            result.warnings.append(f"no lateral lung field ({exc}): the 3D lungs use the PA lung fields alone")
 
     options = LungOptions()
     if result.options.reduction is not None:

@@ -74,6 +74,10 @@ class RibMeasurements:
     def rbar_mm(self) -> float:
         return self.rbar_px * self.spacing_mm
 
+    def outermost_rows(self) -> dict[str, int]:
+        """Each measured rib's lateral-most row (px): where its arc meets the chest wall."""
+        return {name: rib.outermost_px[0] for name, rib in self.ribs.items()}
+
     def to_dict(self) -> dict:
         s = self.spacing_mm
         ribs = {}

@@ -34,7 +34,7 @@ def _headless_scene():
 def add_to_scene(result, scene) -> dict:
     """Add the nodes of a ``pipeline.Reconstruction`` to ``scene``; return them by role."""
     from . import mrml
-    from .logic import LUNG_COLORS, RIB_COLOR, VIEW_ATTRIBUTE, _ribColors
+    from .logic import LUNG_COLORS, RIB_COLOR, VIEW_ATTRIBUTE, _ribColors, ribTableRows
 
     frame = result.frame
     nodes = {}
@@ -54,10 +54,7 @@ def add_to_scene(result, scene) -> dict:
     if result.rib_seeds:
         nodes["rib seeds"] = mrml.pointsToMarkupsNode(result.rib_seeds, frame, PA, scene, "Rib seeds")
     if result.measurements is not None:
-        s = frame.spacing_mm
-        rows = [{"rib": name, "Sr_mm": rib.bone_radius_px * s, "R_mm": rib.rib_radius_px * s}
-                for name, rib in sorted(result.measurements.ribs.items())]
-        nodes["measurements"] = mrml.tableFromRows(rows, scene, "Rib measurements")
+        nodes["measurements"] = mrml.tableFromRows(ribTableRows(result.measurements), scene, "Rib measurements")
     if result.lateral_points:
         nodes["lateral points"] = mrml.pointsToMarkupsNode(result.lateral_points, frame, LATERAL, scene,
                                                            "Lateral points")
