@@ -51,14 +51,36 @@ def test_finds_both_lungs_at_every_resolution(spacing):
 def test_every_stage_is_kept_and_refinement_does_not_hurt():
     radiograph, left, right = synthetic_pa(1.0)
     result = lf.segment_lung_fields(radiograph)
-    assert set(result.stages) == {"initial", "paper_discretized", "paper_refined", "discretized", "refined"}
+    assert list(result.stages) == ["initial", "paper_discretized", "paper_refined", "discretized", "refined", "closed"]
     snapped = lf.segment_lung_fields(radiograph, lf.LungFieldParameters(edge_snap=True))
     assert "edges" in snapped.stages and scores.dice(snapped.stages["edges"], left | right) > 0.95
     truth = left | right
     dice = {name: scores.dice(mask, truth) for name, mask in result.stages.items()}
     # on this phantom's sharp steps the chest-wall rule (made for ramps) moves the border out by about 1 mm
     assert dice["refined"] >= dice["discretized"] - 0.015
-    assert np.array_equal(result.stages["refined"], result.mask)
+    assert dice["closed"] >= dice["refined"] - 0.002  # these ellipses have no notch to close
+    assert np.array_equal(result.stages["closed"], result.mask)
+    unclosed = lf.segment_lung_fields(radiograph, lf.LungFieldParameters(notch_closing_mm=0))
+    assert "closed" not in unclosed.stages and np.array_equal(unclosed.stages["refined"], unclosed.mask)
+
+
+def test_close_notches_fills_narrow_notches_only():
+    labels = np.zeros((120, 200), np.uint8)
+    labels[10:110, 10:90] = lf.RIGHT
+    labels[50:70, 60:90] = 0  # a notch 20 px wide, 30 px deep: filled by a disk of 15 px radius
+    labels[10:110, 110:190] = lf.LEFT
+    labels[30:100, 110:160] = 0  # a bay 50 px wide, 70 px high: stays open
+    closed = lf.close_notches(labels, 15.0)
+    assert (closed[50:70, 60:80] == lf.RIGHT).all() and (closed[50:70, 60:90] == lf.RIGHT).mean() > 0.85
+    assert (closed[45:85, 115:150] == 0).all()
+    assert (closed[labels == lf.LEFT] == lf.LEFT).all() and (closed[labels == lf.RIGHT] == lf.RIGHT).all()
+    assert not (closed[:, 90:110] > 0).any()  # the lungs are not bridged
+    assert closed[10, 10] == lf.RIGHT  # convex corners are kept
+
+
+def test_bad_notch_radius_is_refused():
+    with pytest.raises(XrayReconError, match="notch_closing_mm"):
+        lf.LungFieldParameters(notch_closing_mm=-1.0)
 
 
 def test_contours_are_discretized_every_half_rbar_from_the_top():
@@ -92,6 +114,9 @@ def test_profile_placement_rules():
     assert lf.place_boundary(ramp, offsets, "lateral", 0.1, 0.001) == pytest.approx(2, abs=1)  # top of the ramp
     assert lf.place_boundary(ramp, offsets, "medial", 0.1, 0.001) == pytest.approx(-1.5, abs=1)  # first rise
     assert lf.place_boundary(np.full_like(offsets, 0.3), offsets, "up", 0.1, 0.001) is None  # no edge
+    spiked = ramp.copy()
+    spiked[-1] = 3.0  # a vertebra at the far end of the profile does not raise the outside level
+    assert lf.place_boundary(spiked, offsets, "medial", 0.1, 0.001) == pytest.approx(-1.5, abs=1)
 
 
 def test_lateral_and_blank_images_are_refused():
@@ -144,6 +169,10 @@ def test_reference_pa_lung_fields_reach_the_papers_level(simulated_0p7):
     result = lf.segment_lung_fields(pa)
     assert scores.pixel_accuracy(result.mask, truth) > 0.9428
     assert scores.dice(result.mask, truth) > 0.85
+    # regression guard (measured 0.978 / 0.937): refinement and notch closing each help here
+    assert scores.pixel_accuracy(result.mask, truth) > 0.972 and scores.dice(result.mask, truth) > 0.925
+    dice = {name: scores.dice(mask, truth) for name, mask in result.stages.items()}
+    assert dice["closed"] >= dice["refined"] >= dice["discretized"]
 
 
 def test_fine_images_are_segmented_at_the_working_spacing_and_mapped_back():

@@ -1,12 +1,20 @@
 """Benchmark of PA lung-field segmentation against the simulated truth, stage by stage.
 
-    python Testing/benchmarks/benchmark_lung_fields.py [--quick]
+    python Testing/benchmarks/benchmark_lung_fields.py [--quick] [--exact]
 
 Simulates PA radiographs of the reference CT over a sweep of detector spacings
 (0.35-1.4 mm), patient rotations, noise and display contrast curves, segments the
 lung fields and scores every stage against ``lung_mask_pa`` (the lung field a
 radiologist draws): pixel accuracy and Dice, with the source paper's accuracies
-beside ours, and the time per image.
+beside ours, the time per image, the final scores per contrast curve, spacing and
+rotation, and whether refinement ever lowered a score.
+
+The projection is the slow part and depends only on spacing and rotation, so by
+default the CT is projected once per (spacing, rotation) at gamma 1 without noise and
+the contrast curves and noise are applied to that image with the simulator's own
+display formula (``simulation.display_radiograph``: ``(L / L_full) ** gamma + noise``,
+the same seed); this differs from a direct simulation only by the 16-bit rounding of
+the gamma-1 image. ``--exact`` simulates every setting directly instead (slower).
 """
 
 import argparse
@@ -17,6 +25,7 @@ import numpy as np
 
 from XrayRibLungReconLib import scores
 from XrayRibLungReconLib.lung_fields import segment_lung_fields
+from XrayRibLungReconLib.radiograph import Radiograph
 from XrayRibLungReconLib.reference_ct import fetch_reference_ct
 from XrayRibLungReconLib.simulation import SimulationSettings, load_ct, simulate
 
@@ -25,6 +34,7 @@ SPACINGS = (0.35, 0.7, 1.4)
 ROTATIONS = (-8.0, 0.0, 8.0)
 NOISE = (0.0, 0.03)
 GAMMAS = (0.8, 1.3, 2.0)
+FULL_SCALE = 60000.0  # simulation.display_radiograph's full-scale value
 
 
 def sweep(quick: bool):
@@ -33,42 +43,91 @@ def sweep(quick: bool):
     return list(itertools.product(SPACINGS, ROTATIONS, NOISE, GAMMAS))
 
 
+def displayed(linear: Radiograph, noise: float, gamma: float, seed: int = 0) -> Radiograph:
+    """The gamma-1, noise-free simulated PA shown with another contrast curve and noise, as the simulator does."""
+    rng = np.random.default_rng(seed)
+    shown = (linear.pixels.astype(np.float64) / FULL_SCALE) ** gamma
+    if noise > 0:
+        shown = shown + rng.normal(0.0, noise, shown.shape)
+    pixels = np.round(np.clip(shown, 0.0, 1.0) * FULL_SCALE).astype(np.uint16)
+    return Radiograph(pixels, linear.spacing_mm, linear.view, linear.source, list(linear.warnings))
+
+
+def simulated_cases(ct, settings_list, exact: bool):
+    """Yield (setting, PA radiograph, truth mask) for every setting of the sweep."""
+    projected = {}
+    for spacing, rotation, noise, gamma in settings_list:
+        if exact:
+            sim = simulate(ct, SimulationSettings(spacing_mm=spacing, rotation_deg=rotation, noise=noise,
+                                                  gamma=gamma))
+            yield (spacing, rotation, noise, gamma), sim.pa, sim.truth_masks["lung_mask_pa"]
+            continue
+        if (spacing, rotation) not in projected:
+            projected.clear()
+            sim = simulate(ct, SimulationSettings(spacing_mm=spacing, rotation_deg=rotation, noise=0.0, gamma=1.0))
+            projected[(spacing, rotation)] = (sim.pa, sim.truth_masks["lung_mask_pa"])
+        linear, truth = projected[(spacing, rotation)]
+        yield (spacing, rotation, noise, gamma), displayed(linear, noise, gamma), truth
+
+
+def summary(title: str, groups: dict) -> None:
+    print(f"\nfinal stage by {title}: accuracy mean (min), Dice mean (min)")
+    for key, pairs in sorted(groups.items()):
+        accuracy, dice = np.array(pairs).T
+        print(f"  {key:>6g}  {accuracy.mean():.4f} ({accuracy.min():.4f})  {dice.mean():.4f} ({dice.min():.4f})")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="three settings only")
+    parser.add_argument("--exact", action="store_true", help="simulate every setting directly (slower)")
     args = parser.parse_args()
     reference = fetch_reference_ct()
     ct = load_ct(reference.ct_path, reference.labels_path, reference.label_names())
-    results, seconds = {}, []
-    print(f"{'spacing':>7} {'rot':>4} {'noise':>5} {'gamma':>5} {'px':>9} {'time s':>6}  accuracy / Dice per stage")
-    for spacing, rotation, noise, gamma in sweep(args.quick):
-        sim = simulate(ct, SimulationSettings(spacing_mm=spacing, rotation_deg=rotation, noise=noise, gamma=gamma))
-        truth = sim.truth_masks["lung_mask_pa"]
-        start = time.perf_counter()
+    settings_list = sorted(sweep(args.quick), key=lambda s: (s[0], s[1]))
+    results, seconds, lowered = {}, [], []
+    by = {"gamma": {}, "spacing mm": {}, "rotation deg": {}, "noise": {}}
+    print(f"{'spacing':>7} {'rot':>4} {'noise':>5} {'gamma':>5} {'px':>9} {'cpu s':>6}  accuracy / Dice per stage")
+    for (spacing, rotation, noise, gamma), pa, truth in simulated_cases(ct, settings_list, args.exact):
+        setting = f"{spacing:7.2f} {rotation:4.0f} {noise:5.2f} {gamma:5.1f}"
+        if not seconds:  # warm-up, untimed: the first call also imports scikit-image
+            try:
+                segment_lung_fields(pa)
+            except ValueError:
+                pass
+        start, cpu_start = time.perf_counter(), time.process_time()
         try:
-            result = segment_lung_fields(sim.pa)
+            result = segment_lung_fields(pa)
         except ValueError as exc:
-            print(f"{spacing:7.2f} {rotation:4.0f} {noise:5.2f} {gamma:5.1f}  FAILED: {exc}")
+            print(f"{setting}  FAILED: {exc}")
             continue
-        seconds.append((sim.pa.shape, time.perf_counter() - start))
-        row = []
+        seconds.append((pa.shape, time.perf_counter() - start, time.process_time() - cpu_start))
+        row, pairs = [], {}
         for stage, mask in result.stages.items():
-            pair = (scores.pixel_accuracy(mask, truth), scores.dice(mask, truth))
-            results.setdefault(stage, []).append(pair)
-            row.append(f"{stage} {pair[0]:.4f}/{pair[1]:.4f}")
-        size = f"{sim.pa.shape[1]}x{sim.pa.shape[0]}"
-        setting = f"{spacing:7.2f} {rotation:4.0f} {noise:5.2f} {gamma:5.1f} {size:>9}"
-        print(f"{setting} {seconds[-1][1]:6.2f}  " + ", ".join(row))
+            pairs[stage] = (scores.pixel_accuracy(mask, truth), scores.dice(mask, truth))
+            results.setdefault(stage, []).append(pairs[stage])
+            row.append(f"{stage} {pairs[stage][0]:.4f}/{pairs[stage][1]:.4f}")
+        final = pairs[list(pairs)[-1]]
+        for name, value in zip(by, (gamma, spacing, rotation, noise)):
+            by[name].setdefault(value, []).append(final)
+        if final[0] < pairs["discretized"][0] or final[1] < pairs["discretized"][1]:
+            lowered.append(setting)
+        print(f"{setting} {pa.shape[1]:>4}x{pa.shape[0]:<4} {seconds[-1][2]:6.2f}  " + ", ".join(row), flush=True)
     print("\nstage               paper acc   our acc mean (min)   our Dice mean (min)")
     for stage, pairs in results.items():
         accuracy, dice = np.array(pairs).T
         paper = f"{PAPER_ACCURACY[stage]:.4f}" if stage in PAPER_ACCURACY else "   -  "
         print(f"{stage:<20} {paper:>8}   {accuracy.mean():.4f} ({accuracy.min():.4f})      "
               f"{dice.mean():.4f} ({dice.min():.4f})")
-    for shape, duration in seconds:
-        if max(shape) >= 1000:
-            print(f"time for a {shape[1]}x{shape[0]} px image: {duration:.2f} s")
-            break
+    for title, groups in by.items():
+        summary(title, groups)
+    print(f"\nrefinement (final vs discretized) lowered accuracy or Dice in {len(lowered)} of {len(seconds)} cases"
+          + (": " + "; ".join(lowered) if lowered else ""))
+    large = np.array([(wall, cpu) for shape, wall, cpu in seconds if max(shape) >= 1000])
+    if len(large):
+        print(f"time for a ~1024 px image ({len(large)} images, OMP_NUM_THREADS=1 advised): CPU mean "
+              f"{large[:, 1].mean():.2f} s, max {large[:, 1].max():.2f} s; wall mean {large[:, 0].mean():.2f} s, "
+              f"max {large[:, 0].max():.2f} s (wall time includes waiting for a shared CPU)")
     print("targets: accuracy >= 0.985 and Dice >= 0.96 after refinement; under 0.5 s per 1024 px image")
 
 

@@ -6,8 +6,9 @@ clearing; Gaussian smoothing and re-threshold; the two largest regions; boundary
 tracing from the top-most pixel with a vertex every ``rbar / 2``; normal-profile
 refinement of the lower inner boundary. **Beyond** the paper, every boundary point
 (not only the lower inner ones) is placed by its own intensity profile with a rule for
-the part of the lung it faces (``place_boundary``), and images finer than 1 mm are
-segmented on a 1 mm grid. A marker watershed on the gradient magnitude
+the part of the lung it faces (``place_boundary``), notches narrower than 30 mm are then
+closed (``close_notches``: hilar vessels and sharp cardiophrenic angles), and images
+finer than 1 mm are segmented on a 1 mm grid. A marker watershed on the gradient magnitude
 (``LungFieldParameters.edge_snap``) is kept as an option; on the simulated sweep it made
 the profile placement worse, so it is off by default.
 
@@ -59,6 +60,11 @@ class LungFieldParameters:
     ramp_correction: float = 0.5  # share of the blur shift taken off at chest wall and apex (1: sharp steps stay)
     max_area_fraction: float = 0.7  # a "lung field" larger than this share of the image is refused
     working_spacing_mm: float | None = 1.0  # finer images are segmented at this spacing, then mapped back
+    notch_closing_mm: float = 15.0  # beyond: close notches narrower than twice this radius (0 = off)
+
+    def __post_init__(self):
+        if not np.isfinite(self.notch_closing_mm) or self.notch_closing_mm < 0:
+            raise InputImageError(f"notch_closing_mm must be a length >= 0 mm, got {self.notch_closing_mm}")
 
 
 @dataclass
@@ -400,7 +406,9 @@ def place_boundary(profile: np.ndarray, offsets: np.ndarray, kind: str, rise_fra
       where the rise ends (the top of the ramp);
     - mediastinum and diaphragm ('medial', 'down'): silhouettes, so the lung ends
       where the intensity first rises above the lung's own level by ``rise_fraction``
-      of the lung-to-outside contrast.
+      of the lung-to-outside contrast (lung level: median of the inner half of the
+      profile; outside level: median of its outer half, so a single bright spot at the
+      profile's end, a vertebra or a rib, does not raise it).
     ``blur_px`` is the Gaussian sigma the profile was smoothed with: on a blurred sharp
     step the rise falls to 25 % of its peak 1.67 sigma past the edge and the intensity
     passes ``rise_fraction`` (10 %) of the step 1.28 sigma before it; both are taken off
@@ -424,7 +432,7 @@ def place_boundary(profile: np.ndarray, offsets: np.ndarray, kind: str, rise_fra
         return max(offsets[steepest], offsets[end] - ramp_end)
     deep = offsets < 0.5 * offsets[0]
     lung = float(np.median(profile[deep])) if deep.any() else float(profile[0])
-    level = lung + max(rise_fraction * (float(profile[-1]) - lung), min_rise)
+    level = lung + max(rise_fraction * (float(np.median(profile[offsets > 0.5 * offsets[-1]])) - lung), min_rise)
     above = np.flatnonzero((profile > level) & (offsets > 0.5 * offsets[0]))
     if not above.size:
         return offsets[steepest]
@@ -456,6 +464,29 @@ def refine_by_profiles(image: np.ndarray, region: np.ndarray, side: str, spacing
         moves[index] = 0.0 if found is None else found
     moves = ndimage.median_filter(moves, size=5, mode="wrap")
     return polygon_mask(vertices + moves[:, None] * normals, image.shape)
+
+
+# --- beyond: notches closed -------------------------------------------------------------------
+
+def close_notches(labels: np.ndarray, radius_px: float) -> np.ndarray:
+    """Each lung closed with a disk of ``radius_px``: notches narrower than its diameter are filled.
+
+    A radiologist's lung field is one smooth outline: hilar vessels, a rib or a vessel
+    crossing the border leave bright bumps that the profiles take for the border, and sharp
+    cardiophrenic angles get cut. Closing fills such notches but keeps convex tips (the
+    costophrenic angles) and shapes wider than the disk (the heart, the diaphragm dome).
+    Computed with distance transforms, so the cost does not grow with the radius. A lung
+    never takes the other lung's pixels.
+    """
+    out = labels.copy()
+    pad = int(np.ceil(radius_px)) + 2
+    for value in (LEFT, RIGHT):
+        region = np.pad(labels == value, pad)
+        dilated = ndimage.distance_transform_edt(~region) <= radius_px
+        closed = ndimage.distance_transform_edt(dilated) > radius_px
+        closed = ndimage.binary_fill_holes(closed | region)[pad:-pad, pad:-pad]
+        out[closed & (labels == 0)] = value
+    return out
 
 
 # --- the whole stage ---------------------------------------------------------------------------
@@ -561,6 +592,12 @@ def segment_lung_fields(radiograph: Radiograph, params: LungFieldParameters | No
                                           sigma_px, min_rise) for side, v in contours.items()}
         final = _polygons(contours, image.shape)
         stages["refined"] = final > 0
+    if params.notch_closing_mm > 0:
+        report(0.95, "closing notches of the lung outlines")
+        final = close_notches(final, params.notch_closing_mm / spacing)
+        contours = {side: trace_contour(final == value, vertex_px) for side, value in (("left", LEFT),
+                                                                                       ("right", RIGHT))}
+        stages["closed"] = final > 0
     check_plausible(image, final, params, rbar_px)
     report(1.0, "lung fields done")
     return LungFieldResult(final, contours, stages, rbar_px, rbar_source,
