@@ -16,6 +16,7 @@ from XrayRibLungReconLib.rib_cage import (
     RibCage,
     RibCageOptions,
     analyse_rib_mask,
+    estimate_rotation,
     make_template,
     reconstruct_rib_cage,
     rib_label,
@@ -48,14 +49,25 @@ def synthetic_rib_surface(side: str, number: int, samples: int = 400) -> np.ndar
     return np.stack([ring_r.ravel(), ring_a.ravel(), ring_s.ravel()], -1)
 
 
-def synthetic_case():
+CAGE_AXIS_RA = (-180.0, -200.0)  # the synthetic cage's vertical axis (R, A mm)
+
+
+def rotated_about_vertical(points: np.ndarray, angle_deg: float) -> np.ndarray:
+    """Turn RAS points about the cage's vertical axis; + turns the left side (R < axis) toward A,
+    as ``simulation.rotate_about_vertical``."""
+    c, s = np.cos(np.radians(angle_deg)), np.sin(np.radians(angle_deg))
+    r, a = points[:, 0] - CAGE_AXIS_RA[0], points[:, 1] - CAGE_AXIS_RA[1]
+    return np.stack([CAGE_AXIS_RA[0] + c * r + s * a, CAGE_AXIS_RA[1] - s * r + c * a, points[:, 2]], -1)
+
+
+def synthetic_case(rotation_deg: float = 0.0):
     from scipy import ndimage
 
     masks, surfaces, lateral = {}, {}, {}
     for side in ("left", "right"):
         for number in RIBS:
             name = f"rib_{side}_{number}"
-            surface = synthetic_rib_surface(side, number)
+            surface = rotated_about_vertical(synthetic_rib_surface(side, number), rotation_deg)
             surfaces[name] = surface
             pixels = np.round(FRAME.ras_to_pa_pixel(surface)).astype(int)
             mask = np.zeros(FRAME.pa_shape, bool)
@@ -103,7 +115,7 @@ def test_every_rib_is_reconstructed_near_its_tube(case, cage):
 def test_plain_method_variants_also_fit(case):
     masks, surfaces, measurements, borders = case
     for options in (RibCageOptions(sections="circular", depth_reference="border_at_height"),
-                    RibCageOptions(depth="lateral_slope")):
+                    RibCageOptions(depth="lateral_slope"), RibCageOptions(lateral_arc="column", rotation="none")):
         result = reconstruct_rib_cage(masks, measurements, borders, FRAME, options)
         mean = np.mean([_mean_distance(result.meshes[n], surfaces[n]) for n in surfaces])
         assert mean < 4.0, (options, mean)
@@ -214,7 +226,8 @@ def test_bad_inputs_name_the_problem(case):
     with pytest.raises(GeometryError, match="spacing|mm"):
         reconstruct_rib_cage(masks, measurements, borders, ImageFrame(1.0, FRAME.pa_shape, FRAME.lateral_shape))
     for bad in (dict(vertices_per_ring=7), dict(steps=6), dict(sections="square"), dict(depth="x"),
-                dict(rings_per_rbar=float("nan")), dict(depth_reference="y")):
+                dict(rings_per_rbar=float("nan")), dict(depth_reference="y"), dict(rotation="sideways"),
+                dict(rotation=45.0), dict(rotation=float("nan")), dict(lateral_arc="zigzag")):
         with pytest.raises(GeometryError):
             RibCageOptions(**bad)
 
@@ -247,3 +260,41 @@ def test_tube_mesh_of_a_straight_tube_is_closed():
     assert mesh.GetNumberOfPoints() == 4 * 8 + 2
     assert mesh.GetNumberOfCells() == 2 * 3 * 8 + 2 * 8
     assert isinstance(RibCage({}, {}, {}, {}).all_interior_points(), np.ndarray)
+
+
+@pytest.fixture(scope="module")
+def rotated_case():
+    masks, surfaces, points = synthetic_case(rotation_deg=8.0)
+    return masks, surfaces, measure_ribs(masks, SPACING), lateral_borders(points, FRAME.lateral_shape)
+
+
+def _outlines(masks, measurements):
+    return {name: analyse_rib_mask(masks[name], measurements.ribs[name], name) for name in measurements.ribs}
+
+
+def test_rotation_is_estimated_from_the_pa_masks(case, rotated_case):
+    masks, _, measurements, borders = case
+    still = estimate_rotation(_outlines(masks, measurements), borders, FRAME)
+    assert abs(still.angle_deg) < 1.5, still
+    masks, _, measurements, borders = rotated_case
+    turned = estimate_rotation(_outlines(masks, measurements), borders, FRAME)
+    assert 6.0 < turned.angle_deg < 10.0, turned  # truth: +8 deg (left side turned forward)
+    assert len(turned.per_rib) >= 4
+    # only one side segmented: no rib pair, so no estimate, and the reason is given
+    left_only = {n: o for n, o in _outlines(masks, measurements).items() if "left" in n}
+    none = estimate_rotation(left_only, borders, FRAME)
+    assert none.angle_deg == 0.0 and not none.per_rib and "no rib pair" in none.source
+
+
+def test_rotated_chest_each_side_gets_its_own_depth(rotated_case):
+    masks, surfaces, measurements, borders = rotated_case
+    means = {}
+    for rotation in ("none", "from_pa"):
+        result = reconstruct_rib_cage(masks, measurements, borders, FRAME, RibCageOptions(rotation=rotation))
+        assert not result.skipped
+        means[rotation] = np.mean([_mean_distance(result.meshes[n], surfaces[n]) for n in surfaces])
+    assert means["from_pa"] < means["none"] - 0.2, means
+    assert result.rotation is not None and result.rotation.angle_deg > 0
+    # the side turned forward (left) stops in front of the rear border point, the other side reaches it
+    assert result.templates["rib_left_5"].info["rotation_rear_shift_mm"] > 1.0
+    assert result.templates["rib_right_5"].info["rotation_rear_shift_mm"] == pytest.approx(0.0)

@@ -16,8 +16,8 @@ true rib surface within 5 mm of the reconstruction; each model is compared with 
 CT rib (a model near the wrong rib counts as far); ``cage`` coverage also counts the
 surface of truth ribs that have no model. For the default options the label-free pooled
 figures (any model point to any CT rib point, as ``metrics.score_rib_cage``) are printed
-too. Rear points that do not descend with the rib number (ribs 2 and 3 can sit
-at the same height on the lateral image) are dropped, as ``lateral_borders`` requires.
+too. The borders are built from all the true points, as the pipeline does; rear points that
+do not descend with the rib number are dropped only if ``lateral_borders`` refuses them.
 """
 
 import argparse
@@ -26,6 +26,7 @@ import time
 import numpy as np
 from scipy.spatial import cKDTree
 
+from XrayRibLungReconLib.errors import GeometryError
 from XrayRibLungReconLib.lateral_borders import lateral_borders
 from XrayRibLungReconLib.reference_ct import fetch_reference_ct
 from XrayRibLungReconLib.rib_cage import RibCageOptions, pa_dice, reconstruct_rib_cage, rib_label
@@ -40,22 +41,39 @@ from XrayRibLungReconLib.simulation import SimulationSettings, load_ct, simulate
 
 SWEEP = [(0.7, 0.0, 0.0), (1.0, 0.0, 0.0), (1.4, 0.0, 0.0), (1.0, 5.0, 0.0), (1.0, -5.0, 0.0), (1.4, -5.0, 0.02)]
 QUICK = [(1.0, 0.0, 0.0), (1.4, 5.0, 0.02)]
-PLAIN = dict(sections="circular", depth="scale", depth_reference="border_at_height", floating="scale")
-BEYOND = {"elliptical": dict(sections="elliptical"), "rib_points": dict(depth_reference="rib_points"),
-          "neighbour_arc": dict(floating="neighbour_arc"), "lateral_slope": dict(depth="lateral_slope")}
-DEFAULT_OFF = {"elliptical": dict(sections="circular"), "rib_points": dict(depth_reference="border_at_height"),
-               "neighbour_arc": dict(floating="scale"), "lateral_slope": dict(depth="scale")}
+ITEMS = {  # beyond-the-paper item: (option, its value beyond the paper, the paper's value)
+    "elliptical": ("sections", "elliptical", "circular"),
+    "rib_points": ("depth_reference", "rib_points", "border_at_height"),
+    "neighbour_arc": ("floating", "neighbour_arc", "scale"),
+    "lateral_slope": ("depth", "lateral_slope", "scale"),
+    "rotation": ("rotation", "from_pa", "none"),
+    "lateral_arc": ("lateral_arc", "arc_length", "column"),
+}
+PLAIN = {option: paper for option, _, paper in ITEMS.values()}
 
 
 def variants() -> dict:
+    """The paper's plain method, plain + each item, our defaults, and the defaults with each item flipped."""
     out = {"plain (paper)": RibCageOptions(**PLAIN)}
-    out.update({f"plain + {k}": RibCageOptions(**{**PLAIN, **v}) for k, v in BEYOND.items()})
-    out["default"] = RibCageOptions()
+    for key, (option, beyond, _) in ITEMS.items():
+        out[f"plain + {key}"] = RibCageOptions(**{**PLAIN, option: beyond})
     defaults = RibCageOptions()
-    for key, change in DEFAULT_OFF.items():
-        name = f"default, {key} toggled"
-        out[name] = RibCageOptions(**{**defaults.__dict__, **change})
+    out["default"] = defaults
+    for key, (option, beyond, paper) in ITEMS.items():
+        state = "off" if getattr(defaults, option) == beyond else "on"
+        flipped = paper if state == "off" else beyond
+        out[f"default, {key} {state}"] = RibCageOptions(**{**defaults.__dict__, option: flipped})
     return out
+
+
+def border_curves(points: dict, lateral_shape) -> tuple[dict, list]:
+    """The lateral borders from all the true points, as the pipeline builds them; only if
+    ``lateral_borders`` refuses them are rear points out of order dropped (returned)."""
+    try:
+        return lateral_borders(points, lateral_shape), []
+    except GeometryError:
+        kept, dropped = descending_rear_points(points)
+        return lateral_borders(kept, lateral_shape), dropped
 
 
 def descending_rear_points(points: dict) -> tuple[dict, list]:
@@ -155,8 +173,7 @@ def main() -> None:
     for index, (spacing, rotation, noise) in enumerate(QUICK if args.quick else SWEEP):
         sim = simulate(ct, SimulationSettings(spacing_mm=spacing, rotation_deg=rotation, noise=noise))
         truth = truth_surfaces(sim.ribs_3d, sim.meta["settings"]["truth_voxel_mm"])
-        points, dropped = descending_rear_points(sim.lateral_points)
-        borders = lateral_borders(points, sim.frame.lateral_shape)
+        borders, dropped = border_curves(sim.lateral_points, sim.frame.lateral_shape)
         measurements = measure_ribs(sim.rib_masks, sim.frame.spacing_mm)
         note = f"  (rear points dropped: {', '.join(dropped)})" if dropped else ""
         print(f"\nspacing {spacing} mm, rotation {rotation:+g} deg, noise {noise}: "
@@ -173,6 +190,10 @@ def main() -> None:
                 dice = [pa_dice(t, sim.rib_masks[n], sim.frame) for n, t in cage.templates.items()]
                 print(f"  default: PA silhouette Dice of the templates vs the rib masks: mean {np.mean(dice):.3f}, "
                       f"min {np.min(dice):.3f}; {pooled_text(cage, truth)}")
+                if cage.rotation is not None:
+                    per_rib = " ".join(f"{n}:{a:+.1f}" for n, a in sorted(cage.rotation.per_rib.items()))
+                    print(f"  default: estimated rotation {cage.rotation.angle_deg:+.1f} deg (simulated {rotation:+g}; "
+                          f"per rib pair {per_rib})")
             print(summary(name, scores, seconds) + (f"  skipped {sorted(cage.skipped)}" if cage.skipped else ""))
         if not args.no_e2e:
             end_to_end(sim, borders, truth, totals, index == 0 or args.per_rib)

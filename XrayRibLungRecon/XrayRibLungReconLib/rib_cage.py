@@ -37,7 +37,11 @@ Beyond the paper (``RibCageOptions``, each measured against the plain method in
 half-thickness from the measured ``Sr``, height from the PA edges); the rib's own
 labelled border points ``P<n>`` / ``A<n>`` for its depth; ribs that do not reach the
 front (11-12) built as an arc of their neighbour's template; the anterior rings' depth
-from the rib's slope in the lateral view.
+from the rib's slope in the lateral view; the patient's rotation about the vertical axis
+(``estimate_rotation``: the sternum's and the spine's sideways shift on the PA image), so
+that on a rotated chest each side's rib ends get their own depth (a border point ``P<n>`` /
+``A<n>`` is the extreme of both sides' rib n); rings on the rib's near-vertical lateral
+arc spread along its PA centreline, each as tall as the rib is wide there (``ring_edges``).
 """
 
 from __future__ import annotations
@@ -57,6 +61,9 @@ STEP_NAMES = ("trim_anterior", "anchor_lateral", "translate_rings_to_edges", "fi
               "fit_depth_to_borders")
 MIN_RINGS = 3  # a rib tube needs at least this many rings
 DEFAULT_RBAR_MM = 25.0  # typical spacing of consecutive ribs (used only when rbar cannot be measured)
+END_TAPER_RAD = np.pi / 8  # shortest span of t over which a rotated rib's anterior end is moved
+MIN_CHEST_DEPTH_MM = 40.0  # a rib's border points closer than this in A are not a usable depth
+MAX_ROTATION_DEG = 20.0  # beyond this a chest radiograph pair is not a PA/lateral pair (estimates are clamped)
 DEPTH_SCALE_RANGE = (0.4, 2.5)  # anatomically plausible A scale of a template (warn and clamp outside)
 
 
@@ -76,6 +83,13 @@ class RibCageOptions:
     ``floating``: a rib that does not reach the front border (ribs 11-12) takes the A scale of the nearest
     rib that does: ``"scale"`` (its own half torus) or ``"neighbour_arc"`` (beyond: rebuilt as the arc of
     that rib's larger template out to its own lateral extent).
+    ``rotation``: the patient's rotation about the vertical axis, ``"none"`` (paper: both sides' rib n
+    take the same border points) or ``"from_pa"`` (beyond: estimated by ``estimate_rotation``; each side's
+    ends then get their own depth, see ``fit_depth_to_borders``), or a number (degrees, + turns the
+    patient's left side toward the front, as ``simulation.SimulationSettings.rotation_deg``).
+    ``lateral_arc``: where a ring on the rib's near-vertical lateral arc meets the PA mask: ``"column"``
+    (the centreline's crossing of the ring's column nearest the previous ring) or ``"arc_length"``
+    (beyond: spread evenly along the centreline across the lateral arc, see ``ring_edges``).
     The defaults are the better choice of each pair in ``Testing/benchmarks/benchmark_rib_cage.py``
     (simulated radiographs of the one reference CT, true rib masks and border points).
     """
@@ -84,9 +98,11 @@ class RibCageOptions:
     rings_per_rbar: float = 1.0
     steps: int = 5
     sections: str = "elliptical"
-    depth: str = "lateral_slope"
+    depth: str = "scale"
     depth_reference: str = "rib_points"
     floating: str = "neighbour_arc"
+    rotation: str | float = "from_pa"
+    lateral_arc: str = "arc_length"
 
     def __post_init__(self):
         if self.vertices_per_ring < 4 or self.vertices_per_ring % 2:
@@ -103,6 +119,15 @@ class RibCageOptions:
             raise GeometryError(f"floating {self.floating!r}: use 'scale' or 'neighbour_arc'")
         if self.depth_reference not in ("border_at_height", "rib_points"):
             raise GeometryError(f"depth_reference {self.depth_reference!r}: use 'border_at_height' or 'rib_points'")
+        if self.lateral_arc not in ("column", "arc_length"):
+            raise GeometryError(f"lateral_arc {self.lateral_arc!r}: use 'column' or 'arc_length'")
+        if isinstance(self.rotation, str):
+            if self.rotation not in ("none", "from_pa"):
+                raise GeometryError(f"rotation {self.rotation!r}: use 'none', 'from_pa' or an angle in degrees")
+        elif not (isinstance(self.rotation, (int, float)) and math.isfinite(self.rotation)
+                  and abs(self.rotation) <= MAX_ROTATION_DEG):
+            raise GeometryError(f"rotation {self.rotation!r}: an angle must be a number within "
+                                f"+-{MAX_ROTATION_DEG:g} degrees")
 
 
 @dataclass
@@ -176,6 +201,7 @@ class RibCage:
     skipped: dict  # rib name -> reason it has no mesh
     templates: dict = field(default_factory=dict)  # 'rib_left_3' -> RibTemplate (the final state)
     warnings: list = field(default_factory=list)
+    rotation: PatientRotation | None = None  # the rotation the depths were fitted with (None: not used)
 
     def merged(self):
         """All ribs in one mesh with cell array ``rib`` = n (left) or 12 + n (right), as the truth labels."""
@@ -380,18 +406,57 @@ def ring_edges(template: RibTemplate, outline: RibOutline, frame: ImageFrame,
     sections = {"posterior": line[: k + 1], "anterior": line[k:]}
     widths = {"posterior": outline.width_px[: k + 1], "anterior": outline.width_px[k:]}
     orders = (("posterior", list(range(lateral_ring, -1, -1))), ("anterior", list(range(lateral_ring + 1, n))))
+    positions = np.zeros(n)  # fractional index along the whole centreline
     for part, order in orders:
         previous = float(outline.outermost_px[0])
         section, width = sections[part], widths[part]
-        positions = {}
         for ring in order:
-            row, _, positions[ring] = _crossing(section, width, cols[ring], previous)
+            row, _, position = _crossing(section, width, cols[ring], previous)
+            positions[ring] = position + (k if part == "anterior" else 0)
             previous = row
-        index = np.arange(len(section))
-        for ring in order:
-            row = float(np.interp(positions[ring], index, section[:, 0]))
-            edges[ring] = _vertical_run(outline.mask, row, cols[ring], float(np.interp(positions[ring], index, width)))
+    spread = np.zeros(n, bool)
+    if options.lateral_arc == "arc_length":
+        positions, spread = _spread_over_lateral_arc(template.t, cols, positions, outline)
+    index = np.arange(len(line))
+    rows = np.interp(positions, index, line[:, 0])
+    widths = np.interp(positions, index, outline.width_px)
+    # on the lateral arc a column runs along the rib: a ring is as tall as a tube of the rib's width
+    # descending as the rings do (rows per mm of the template's horizontal path, R dt)
+    descent = np.abs(np.gradient(rows, template.t)) * frame.spacing_mm / max(template.rib_radius_mm, 1e-9)
+    for ring in range(n):
+        edges[ring] = _vertical_run(outline.mask, rows[ring], cols[ring], widths[ring])
+        if spread[ring]:
+            half = 0.5 * widths[ring] * math.hypot(1.0, descent[ring])
+            edges[ring] = np.clip(edges[ring], rows[ring] - half, rows[ring] + half)
     return edges
+
+
+def _spread_over_lateral_arc(t: np.ndarray, cols: np.ndarray, positions: np.ndarray,
+                             outline: RibOutline) -> tuple[np.ndarray, np.ndarray]:
+    """Rings whose column lies within half the rib's width of its outermost column see the near-vertical
+    lateral arc, where a column does not say where along the rib a ring is: their centreline positions
+    are spread linearly in ``t`` (arc length) between the nearest rings outside that band. Returns the
+    positions and which rings were spread."""
+    sign = _lateral_col_sign(outline.side)
+    k = outline.outer_index
+    band = sign * (cols - outline.centreline[k, 1]) > -max(1.0, 0.5 * float(outline.width_px[k]))
+    lateral_ring = int(np.argmin(np.abs(t - np.pi / 2)))
+    spread = np.zeros(len(t), bool)
+    if not band[lateral_ring]:
+        return positions, spread
+    first, last = lateral_ring, lateral_ring
+    while first - 1 >= 0 and band[first - 1]:
+        first -= 1
+    while last + 1 < len(t) and band[last + 1]:
+        last += 1
+    below, above = max(first - 1, 0), min(last + 1, len(t) - 1)
+    if above - below < 2 or positions[above] <= positions[below]:
+        return positions, spread
+    out = positions.copy()
+    inside = np.arange(below + 1, above)
+    out[inside] = np.interp(t[inside], [t[below], t[above]], [positions[below], positions[above]])
+    spread[inside] = True
+    return out, spread
 
 
 def _crossing(line: np.ndarray, width: np.ndarray, col: float, previous_row: float) -> tuple[float, float, float]:
@@ -554,31 +619,38 @@ def depth_targets(template: RibTemplate, borders: dict, frame: ImageFrame, rbar_
 
 
 def fit_depth_to_borders(template: RibTemplate, borders: dict, frame: ImageFrame, rbar_px: float,
-                         options: RibCageOptions | None = None, scale: float | None = None) -> RibTemplate:
+                         options: RibCageOptions | None = None, scale: float | None = None,
+                         rotation: PatientRotation | None = None, partner: RibTemplate | None = None) -> RibTemplate:
     """Step 5: translate and scale the template along A so its rear-most vertex lies on the rear
     border and its front-most vertex on the front border, at their heights.
 
     ``scale`` (the A scale) is computed from both borders unless given: a rib whose front end
     has no front border (floating ribs 11-12) is only translated, with a neighbour's scale.
     ``depth="lateral_slope"`` then sets the anterior rings' depth by their height (the rib's slope in the
-    lateral view) between the lateral-most ring and the front end."""
+    lateral view) between the lateral-most ring and the front end.
+
+    ``rotation`` (beyond, a ``PatientRotation``): a border point is the extreme of both sides' rib of its
+    number, so on a rotated chest the side whose end the rotation turns away from the border stops short
+    of it. The end is moved back from the border by ``rotation_end_shifts`` (``partner``: the other side's
+    PA-aligned template of the same number), tapering to no move at the lateral-most ring."""
     options = options or RibCageOptions()
     targets = depth_targets(template, borders, frame, rbar_px, options)
     if not math.isfinite(targets["rear_border_a"]):
         raise GeometryError("the rear border is not defined at this rib's height")
     info = {}
+    rear_target, front_target = targets["rear_border_a"], targets["front_border_a"]
     if scale is None:
-        if not math.isfinite(targets["front_border_a"]):
+        if not math.isfinite(front_target):
             raise GeometryError("the front border is not defined at this rib's anterior end")
         extent = targets["front_a"] - targets["rear_a"]
         if extent <= 1e-6:
             raise GeometryError("the template has no depth extent")
-        scale = (targets["front_border_a"] - targets["rear_border_a"]) / extent
+        scale = (front_target - rear_target) / extent
         lo, hi = DEPTH_SCALE_RANGE
         if not lo <= scale <= hi:
             info["depth_scale_clamped_from"] = float(scale)
             scale = float(np.clip(scale, lo, hi))
-    offset = targets["rear_border_a"] - scale * targets["rear_a"]
+    offset = rear_target - scale * targets["rear_a"]
     centres, radial, up = template.centres.copy(), template.radial.copy(), template.up.copy()
     centres[:, 1] = offset + scale * centres[:, 1]
     radial[:, 1] *= scale
@@ -586,9 +658,44 @@ def fit_depth_to_borders(template: RibTemplate, borders: dict, frame: ImageFrame
     out = template.copy(centres=centres, radial=radial, up=up)
     if options.depth == "lateral_slope" and math.isfinite(targets["front_border_a"]):
         out = _depth_from_lateral_slope(out, frame)
+    if rotation is not None and rotation.angle_deg != 0.0:
+        rear_mm, front_mm = rotation_end_shifts(template, partner, rotation)
+        out = _shift_ends(out, rear_mm, front_mm if math.isfinite(targets["front_border_a"]) else 0.0)
+        info.update(rotation_deg=rotation.angle_deg, rotation_rear_shift_mm=rear_mm, rotation_front_shift_mm=front_mm)
     out.info.update(info, depth_scale=float(scale), used_front_border=math.isfinite(targets["front_border_a"]))
     out.steps_done = template.steps_done + ("fit_depth_to_borders",)
     return out
+
+
+def rotation_end_shifts(template: RibTemplate, partner: RibTemplate | None,
+                        rotation: PatientRotation) -> tuple[float, float]:
+    """How far (A mm) this rib's posterior end lies in front of the rear border point and its anterior
+    end behind the front border point (<= 0) when the chest is rotated: a border point is the extreme of
+    both sides' rib of its number, and the rotation moves each side's end by ``depth_offset_mm`` at the
+    end's R; ``partner`` is the other side's PA-aligned template of the same number (or None)."""
+    ends = []
+    for member in (template, partner):
+        if member is not None:
+            vertices = member.vertices().reshape(-1, 3)
+            ends.append((float(rotation.depth_offset_mm(vertices[np.argmin(vertices[:, 1]), 0])),
+                         float(rotation.depth_offset_mm(vertices[np.argmax(vertices[:, 1]), 0]))))
+    own_rear, own_front = ends[0]
+    return own_rear - min(e[0] for e in ends), own_front - max(e[1] for e in ends)
+
+
+def _shift_ends(template: RibTemplate, rear_mm: float, front_mm: float) -> RibTemplate:
+    """Move the posterior end by ``rear_mm`` and the anterior end by ``front_mm`` along A, tapering
+    linearly in ``t`` to no move at the lateral-most ring (a rotation about the vertical axis barely moves
+    the lateral arc of a round cage on the PA-matched rings, but moves the ends near the midline); the
+    anterior taper spans at least ``END_TAPER_RAD`` of ``t``, so a rib that ends near its lateral arc
+    still brings its end to its own depth."""
+    t, lateral = template.t, np.pi / 2
+    start = min(lateral, float(t.max()) - END_TAPER_RAD)  # a rib ending at its lateral arc moves its end too
+    w_posterior = np.clip((lateral - t) / max(lateral - t.min(), 1e-9), 0.0, 1.0)
+    w_anterior = np.clip((t - start) / max(t.max() - start, 1e-9), 0.0, 1.0)
+    centres = template.centres.copy()
+    centres[:, 1] += rear_mm * w_posterior + front_mm * w_anterior
+    return template.copy(centres=centres)
 
 
 def _depth_from_lateral_slope(template: RibTemplate, frame: ImageFrame) -> RibTemplate:
@@ -606,6 +713,73 @@ def _depth_from_lateral_slope(template: RibTemplate, frame: ImageFrame) -> RibTe
     centres = template.centres.copy()
     centres[:, 1] = np.where(after, a[lateral] + f * (a[front] - a[lateral]), a)
     return template.copy(centres=centres)
+
+
+# --- the patient's rotation about the vertical axis ---------------------------------------------
+
+@dataclass
+class PatientRotation:
+    """The patient's rotation about the vertical axis through R = ``centre_r_mm`` (RAS mm) of the image frame.
+
+    ``angle_deg`` > 0 turns the patient's left side toward the front (R toward A, seen from above), as
+    ``simulation.SimulationSettings.rotation_deg``. ``per_rib``: each rib pair's estimate (deg)."""
+
+    angle_deg: float = 0.0
+    centre_r_mm: float = 0.0
+    per_rib: dict = field(default_factory=dict)
+    source: str = "given"
+
+    def depth_offset_mm(self, r_mm):
+        """A (mm) the rotation adds to a point at R = ``r_mm`` near the midline's depth (first order in the angle)."""
+        return -math.sin(math.radians(self.angle_deg)) * (np.asarray(r_mm, float) - self.centre_r_mm)
+
+
+def estimate_rotation(outlines: dict, borders: dict, frame: ImageFrame) -> PatientRotation:
+    """The patient's rotation about the vertical axis from the PA rib masks and the lateral borders.
+
+    Turning the chest by ``a`` moves what lies behind the axis (the spine, where the ribs' posterior ends
+    meet) and what lies in front (the sternum, between the ribs' anterior ends) sideways in opposite
+    directions on the PA image: ``R_front - R_spine = sin(a) * (A_front - A_spine)``. For every rib number
+    with both sides reaching the front, the spine is the midpoint of the two ribs' innermost posterior pixels,
+    the front the midpoint of their anterior ends, and the depths those of the rib's border points (``P<n>``,
+    ``A<n>``, or the borders at those heights). The median over ribs is returned (0 when no pair qualifies).
+    """
+    per_rib, spine_r = {}, []
+    numbers = sorted({parse_rib_name(name)[1] for name in outlines})
+    for number in numbers:
+        pair = [outlines.get(f"rib_{side}_{number}") for side in ("left", "right")]
+        if any(outline is None for outline in pair) or front_border_reaches(borders, pair[0].name) is False:
+            continue
+        depths = _pair_depths(pair, borders, frame, number)
+        if depths is None:
+            continue
+        r_spine = np.mean([_col_to_r(frame, o.innermost_px[1]) for o in pair])
+        r_front = np.mean([_col_to_r(frame, o.anterior_end_col) for o in pair])
+        per_rib[number] = math.degrees(math.atan2(r_front - r_spine, depths[1] - depths[0]))
+        spine_r.append(r_spine)
+    if not per_rib:
+        return PatientRotation(0.0, 0.0, {}, "no rib pair reaches the front border: rotation taken as 0")
+    angle = float(np.clip(np.median(list(per_rib.values())), -MAX_ROTATION_DEG, MAX_ROTATION_DEG))
+    return PatientRotation(angle, float(np.median(spine_r)), per_rib, f"median of {len(per_rib)} rib pairs")
+
+
+def _pair_depths(pair, borders: dict, frame: ImageFrame, number: int):
+    """(A of the rear border, A of the front border) in mm for rib ``number``, or None."""
+    depths = []
+    for key, label, outline_row in (("rear", f"P{number}", pair[0].innermost_px[0]),
+                                    ("front", f"A{number}", pair[0].centreline[-1, 0])):
+        point = (getattr(borders[key], "points_px", None) or {}).get(label)
+        if point is not None:
+            depths.append(float(frame.lateral_pixel_to_ras(point[0], point[1])[1]))
+        else:
+            depths.append(border_a_mm(borders[key], float(outline_row), frame, tolerance_px=0.0))
+    if not all(math.isfinite(d) for d in depths) or depths[1] - depths[0] < MIN_CHEST_DEPTH_MM:
+        return None
+    return depths
+
+
+def _col_to_r(frame: ImageFrame, col) -> float:
+    return float(-(float(col) + 0.5) * frame.spacing_mm)
 
 
 # --- one rib and the whole cage ----------------------------------------------------------------
@@ -712,7 +886,10 @@ def reconstruct_rib_cage(rib_masks: dict, measurements, borders: dict, frame: Im
                                      outlines[name].innermost_px, arc_radius_mm)
             return align_to_pa(template, outlines[name], frame, options, 4)
 
-        aligned = _fit_depths(aligned, borders, frame, rbar_px, options, cage, rebuild)
+        cage.rotation = patient_rotation(options, outlines, borders, frame)
+        if cage.rotation is not None and not cage.rotation.per_rib and cage.rotation.source != "given":
+            cage.warnings.append(cage.rotation.source)
+        aligned = _fit_depths(aligned, borders, frame, rbar_px, options, cage, rebuild, cage.rotation)
     for name, template in aligned.items():
         vertices = template.vertices()
         if not np.all(np.isfinite(vertices)):
@@ -731,8 +908,23 @@ def reconstruct_rib_cage(rib_masks: dict, measurements, borders: dict, frame: Im
     return cage
 
 
+def patient_rotation(options: RibCageOptions, outlines: dict, borders: dict, frame: ImageFrame):
+    """The ``PatientRotation`` that ``options.rotation`` asks for (None for ``"none"``)."""
+    if options.rotation == "none":
+        return None
+    if options.rotation == "from_pa":
+        return estimate_rotation(outlines, borders, frame)
+    estimate = estimate_rotation(outlines, borders, frame)  # its axis (the spine's R) only labels the frame
+    return PatientRotation(float(options.rotation), estimate.centre_r_mm, {}, "given")
+
+
+def _partner_name(name: str) -> str:
+    side, number = parse_rib_name(name)
+    return f"rib_{'right' if side == 'left' else 'left'}_{number}"
+
+
 def _fit_depths(aligned: dict, borders: dict, frame: ImageFrame, rbar_px: float, options: RibCageOptions,
-                cage: RibCage, rebuild=None) -> dict:
+                cage: RibCage, rebuild=None, rotation: PatientRotation | None = None) -> dict:
     """Step 5 for every rib: ribs reaching the front border first, then the others with the A scale
     of the nearest rib (by number, same side first) that did. With ``options.floating ==
     "neighbour_arc"`` such a rib is first rebuilt by ``rebuild(name, arc_radius_mm)`` as an arc of
@@ -740,7 +932,8 @@ def _fit_depths(aligned: dict, borders: dict, frame: ImageFrame, rbar_px: float,
     done, pending = {}, []
     for name, template in aligned.items():
         try:
-            done[name] = fit_depth_to_borders(template, borders, frame, rbar_px, options)
+            done[name] = fit_depth_to_borders(template, borders, frame, rbar_px, options, rotation=rotation,
+                                              partner=aligned.get(_partner_name(name)))
         except GeometryError:
             pending.append(name)
     scales = {name: t.info["depth_scale"] for name, t in done.items()}
@@ -759,7 +952,8 @@ def _fit_depths(aligned: dict, borders: dict, frame: ImageFrame, rbar_px: float,
             except (MaskError, GeometryError):
                 template = aligned[name]
         try:
-            done[name] = fit_depth_to_borders(template, borders, frame, rbar_px, options, scale=scales[nearest])
+            done[name] = fit_depth_to_borders(template, borders, frame, rbar_px, options, scale=scales[nearest],
+                                              rotation=rotation, partner=aligned.get(_partner_name(name)))
             done[name].info["depth_scale_from"] = nearest
         except GeometryError as exc:
             cage.skipped[name] = str(exc)
