@@ -74,3 +74,77 @@ def test_bad_input():
         propose_lateral_points(image, SPACING, {3: 50.0})
     with pytest.raises(ValueError):
         propose_lateral_points(image, -1.0)
+
+
+def tangential_rib_cage(spacing=1.0, noise=0.0):
+    """A lateral image whose rear ribs are seen tangentially, as on a radiograph: inside the cage's
+    outer border (column ``edge`` per row) the path through a bone shell of 8 mm grows like a square
+    root, so the brightest column lies a rib's thickness inside the border (not at it)."""
+    shape = (int(240 / spacing), int(260 / spacing))
+    rows, cols = np.mgrid[0:shape[0], 0:shape[1]].astype(float) * spacing
+    centre_row, centre_col = 120.0, 120.0
+    body = np.clip(1 - ((rows - centre_row) / 115) ** 2 - ((cols - centre_col) / 125) ** 2, 0, None)
+    edge = centre_col + 95 * np.sqrt(np.clip(1 - ((rows[:, 0] - centre_row) / 100) ** 2, 0, None))  # mm
+    radius, thick = 120.0, 8.0
+
+    def shell(depth):  # bone path (mm) at ``depth`` mm inside a border, faded out over 4 rib thicknesses
+        path = 2 * np.sqrt(np.clip(2 * radius * depth - depth ** 2, 0, None)) - 2 * np.sqrt(
+            np.clip(2 * (radius - thick) * (depth - thick) - (depth - thick) ** 2, 0, None))
+        return np.where(depth < 4 * thick, path, 0.0) * np.clip(1 - depth / (4 * thick), 0, 1)
+
+    front = 2 * centre_col - edge  # the front border mirrors the rear one
+    image = 0.6 * np.sqrt(body) + 0.004 * (shell(edge[:, None] - cols) + shell(cols - front[:, None]))
+    image = image + np.random.default_rng(1).normal(0, noise, shape)
+    return image.astype(np.float32), edge / spacing
+
+
+@pytest.mark.parametrize("spacing, noise", [(1.0, 0.0), (1.4, 0.01)])
+def test_the_rear_border_is_the_onset_of_bone_not_its_brightest_column(spacing, noise):
+    from XrayRibLungReconLib.lateral_border_points import first_peak_borders, onset_rear_border
+
+    image, edge = tangential_rib_cage(spacing, noise)
+    found = onset_rear_border(image, spacing)
+    middle = np.arange(int(60 / spacing), int(180 / spacing))  # rows where the border is steep
+    error_mm = np.abs(found[middle] - edge[middle]) * spacing
+    assert np.isfinite(error_mm).mean() > 0.9
+    assert np.nanmedian(error_mm) <= 2.0
+    old = np.abs(first_peak_borders(image, spacing)[1][middle] - edge[middle]) * spacing
+    assert np.nanmedian(old) > np.nanmedian(error_mm) + 1.0  # the brightest column + half a rib misses it
+
+
+def test_onset_rear_border_bad_input():
+    from XrayRibLungReconLib.lateral_border_points import onset_rear_border
+
+    with pytest.raises(InputImageError, match="blank"):
+        onset_rear_border(np.ones((50, 60), np.float32), 1.0)
+    speck = np.zeros((50, 60), np.float32)
+    speck[20:24, 30:34] = 1.0  # no body wide enough for a chest: no border anywhere
+    assert np.isnan(onset_rear_border(speck, 1.0)).all()
+    with pytest.raises(ValueError, match="spacing"):
+        onset_rear_border(speck, 0.0)
+
+
+def test_near_the_apex_the_rear_border_is_the_inner_detector():
+    from XrayRibLungReconLib.lateral_border_points import APEX_CAP_LEVELS, LEVEL_MM, rear_border
+
+    spacing, apex = 1.0, 20.0
+    onset = np.full(200, 150.0)
+    peak = np.full(200, 140.0)
+    onset[30], peak[31], onset[32] = 170.0, np.nan, np.nan  # the shoulder girdle behind the ribs; gaps
+    onset[33] = peak[33] = np.nan
+    rear = rear_border(onset, peak, apex, spacing)
+    cap_end = int(apex + APEX_CAP_LEVELS * LEVEL_MM / spacing)
+    assert rear[30] == 140.0 and rear[31] == 150.0 and rear[32] == 140.0  # the inner one, or the one found
+    assert np.isnan(rear[33])
+    assert np.all(rear[cap_end + 1:] == 150.0)  # below the cap: the onset of bone
+    onset[150] = np.nan
+    assert rear_border(onset, peak, apex, spacing)[150] == 140.0  # no onset found: the bright peak
+
+
+def test_proposed_rear_points_on_tangential_ribs_lie_on_the_outer_border():
+    image, edge = tangential_rib_cage(1.0)
+    points = propose_lateral_points(image, 1.0)
+    rear = {k: v for k, v in points.items() if k.startswith("P")}
+    assert len(rear) >= 4
+    errors = [abs(col - edge[int(round(row))]) for row, col in rear.values() if 60 <= row <= 180]
+    assert errors and np.median(errors) <= 2.0  # the brightest column + half a rib: 2.9 px inside

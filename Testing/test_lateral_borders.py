@@ -42,6 +42,14 @@ def test_a_cubic_through_points_on_a_circle_follows_the_circle():
     assert np.max(np.abs(curve.cols - expected)) < 1.5  # 2 % of the radius with points 23 degrees apart
 
 
+def test_the_border_does_not_overshoot_its_points():
+    # a steep top (ribs crowding) then a vertical stretch: an interpolating C2 cubic bulges out past col 150
+    points = {"P1": (0.0, 100.0), "P2": (10.0, 150.0), "P3": (20.0, 150.0), "P4": (60.0, 150.0), "P5": (100.0, 150.0)}
+    curve = fit_border(points, "rear")
+    assert curve.cols.max() <= 150.0 + 1e-9 and curve.cols.min() >= 100.0 - 1e-9
+    assert np.all(np.diff(curve.cols) >= -1e-9)  # monotone points give a monotone border
+
+
 def test_one_front_point_gives_a_vertical_front_border():
     curves = lateral_borders({**REAR, "A": (60.0, 35.0)})
     assert np.all(curves["front"].cols == 35.0)

@@ -2,12 +2,23 @@
 
 The user normally clicks one point per rib on the rib cage's rear border (``P<n>``) and
 points on its front border (``A<n>``) of the lateral image; this proposes them so the user
-only corrects them. On each row, scanning inward from the skin (front and back), the first
-bright peak of the smoothed image is the chest wall's ribs (the subcutaneous tissue before
-it is darker); the cage's border is that peak moved out by half a rib thickness
-(``RIB_HALF_MM``), median-smoothed over one rib level. The lateral lung field (dark inside
-the body, cut from the dark subcutaneous strip by an opening of ``OPENING_MM``) gives the
-rows the ribs span.
+only corrects them. Each row is scanned inward from the skin:
+
+- rear (``onset_rear_border``): the first strong onset of bone. Inside the rear-most rib the
+  ray's path through bone grows from zero, so the intensity profile bends upward right at the
+  border (a peak of its second derivative along the row); the brightest column of the rib lies
+  a rib's thickness further in. Onsets within ``SKIN_SKIP_MM`` of the skin (the skin and the fat
+  under it) are skipped. Where both sides' ribs show (a rotated chest) the outer contour is taken.
+  Over the first ``APEX_CAP_LEVELS`` rib levels below the lung apex, where the cage curves forward
+  under the shoulder girdle, the scapulae and the spine's posterior elements lie behind the ribs
+  and give the first onset: there the more anterior of the onset and the first bright peak (as
+  for the front, below) is taken (``rear_border``).
+- front (``first_peak_borders``): the first bright peak of the smoothed image (the chest
+  wall's ribs; the subcutaneous tissue before it is darker) moved out by half a rib thickness
+  (``RIB_HALF_MM``).
+
+Both are median-smoothed over one rib level. The lateral lung field (dark inside the body, cut
+from the dark subcutaneous strip by an opening of ``OPENING_MM``) gives the rows the ribs span.
 
 Rows of the rear points: from ``pa_rib_rows`` (``{n: row}``, the PA row of rib ``n``'s
 posterior part beside the spine, the rows of both images being the same height in the
@@ -15,6 +26,10 @@ image frame), or else a ladder of vertebral levels down from the lung apex (rib 
 rear point at the apex's height; learned from the one reference CT, see the benchmark).
 Front points are labelled ``A1``, ``A2``... in order down the border (not rib numbers).
 Coordinates are lateral-image pixels (row, col); the patient's back is at larger columns.
+
+Learned from the one reference CT (benchmark_lateral_borders.py): the onset is within 1-3 mm of
+the rear border from 1.5 levels below the apex down, 10-40 mm behind it above; the first bright
+peak plus half a rib is 3-17 mm inside the border lower down, 1-7 mm inside near the apex.
 """
 
 from __future__ import annotations
@@ -32,6 +47,10 @@ RIB_HALF_MM = 4.0  # half a rib's thickness: from the chest wall's peak out to t
 PEAK_PROMINENCE = 0.01  # share of the image's range: a peak of the chest wall, not noise
 PEAK_REACH_MM = 60.0  # the chest wall's ribs lie within this depth under the skin
 FRONT_SHARE = 0.7  # front points over the lung's upper 70 % (below, the costal margin turns back)
+ONSET_SIGMA_MM = (3.0, 1.5)  # smoothing (along the rows, along a row) of the profile's second derivative
+ONSET_PROMINENCE = 0.4  # an onset peak's prominence, share of the 99th percentile of the band's onsets
+APEX_CAP_LEVELS = 1.5  # below the lung apex, this many levels: the shoulder girdle lies behind the ribs
+SKIN_SKIP_MM = 10.0  # the skin and the fat under it: onsets this close under the skin of the back are not bone
 
 
 def _normalized(image: np.ndarray) -> np.ndarray:
@@ -131,6 +150,53 @@ def first_peak_borders(lateral: np.ndarray, spacing_mm: float, rib_half_mm: floa
     return (_nan_median_filter(fronts, window), _nan_median_filter(rears, window))
 
 
+def onset_rear_border(lateral: np.ndarray, spacing_mm: float, reach_mm: float = PEAK_REACH_MM) -> np.ndarray:
+    """Per row, the rib cage's rear border column (NaN where not found): scanning inward from the
+    skin of the back, the first strong onset of bone. Inside the rear-most rib the ray's path
+    through bone grows from zero, so the smoothed intensity profile bends upward there (a peak
+    of its second derivative along the row); the soft tissue before it bends only gently.
+    Median-smoothed over one rib level along the rows."""
+    from scipy import signal
+
+    spacing = check_spacing(spacing_mm, "lateral pixel spacing")[0]
+    image = _normalized(lateral)
+    smooth = ndimage.gaussian_filter(image, 2.0 / spacing)
+    body_level = 0.5 * _otsu(smooth)
+    onset = ndimage.gaussian_filter(image, (ONSET_SIGMA_MM[0] / spacing, ONSET_SIGMA_MM[1] / spacing), order=(0, 2))
+    offsets = np.arange(int(SKIN_SKIP_MM / spacing), int(reach_mm / spacing))
+    rears = np.full(image.shape[0], np.nan)
+    if offsets.size < 3:
+        return rears
+    rows, cols = [], []
+    for row in range(image.shape[0]):
+        inside = np.nonzero(smooth[row] >= body_level)[0]
+        if inside.size >= 2 * offsets[-1]:
+            rows.append(row)
+            cols.append(inside[-1] - offsets)
+    if not rows:
+        return rears
+    band = onset[np.array(rows)[:, None], np.clip(np.array(cols), 0, image.shape[1] - 1)]
+    scale = float(np.percentile(band, 99))
+    if scale <= 0:
+        return rears
+    for row, col, profile in zip(rows, cols, band / scale):
+        peaks, _ = signal.find_peaks(profile, prominence=ONSET_PROMINENCE)
+        if peaks.size:
+            rears[row] = col[peaks[0]]
+    return _nan_median_filter(rears, max(3, int(LEVEL_MM / spacing) | 1))
+
+
+def rear_border(onset: np.ndarray, peak: np.ndarray, apex_row: float, spacing_mm: float) -> np.ndarray:
+    """The rear border per row from the two detectors (columns, NaN where neither found it): the
+    onset of bone (the first peak plus half a rib where no onset was found), except over the first
+    ``APEX_CAP_LEVELS`` rib levels below the lung apex, where the scapulae and the spine's posterior
+    elements lie behind the ribs as the cage curves forward: there the more anterior of the two."""
+    cap = np.arange(len(onset)) < apex_row + APEX_CAP_LEVELS * LEVEL_MM / spacing_mm
+    either = np.where(np.isfinite(onset), onset, peak)
+    inner = np.where(np.isfinite(onset) & np.isfinite(peak), np.fmin(onset, peak), either)
+    return np.where(cap, inner, either)
+
+
 def _nan_median_filter(values: np.ndarray, window: int) -> np.ndarray:
     out = np.full(values.shape, np.nan)
     half = window // 2
@@ -166,9 +232,10 @@ def propose_lateral_points(lateral: np.ndarray, spacing_mm: float,
     """
     spacing = check_spacing(spacing_mm, "lateral pixel spacing")[0]
     lung = lateral_lung_field(lateral, spacing)
-    front, rear = first_peak_borders(lateral, spacing)
+    front, peak_rear = first_peak_borders(lateral, spacing)
     lung_rows = np.nonzero(lung.any(axis=1))[0]
     top, bottom = float(lung_rows.min()), float(lung_rows.max())
+    rear = rear_border(onset_rear_border(lateral, spacing), peak_rear, top, spacing)
     half = max(1, int(2.0 / spacing))
     level = LEVEL_MM / spacing
     points = {}
