@@ -182,13 +182,26 @@ def sphere(centre_ras, radius_mm) -> vtkPolyData:
 def test_lung_mask_is_a_filled_sphere_in_place():
     shape, voxel = (40, 50, 30), 1.0
     centre = (-25.0, -15.0, -20.0)
-    mask = lung_mask_volume(sphere(centre, 8.0), shape, voxel)
+    mask = lung_mask_volume(sphere(centre, 8.0), shape, voxel, surface=False)
     assert mask.dtype == bool and mask.shape == shape
     assert np.count_nonzero(mask) == pytest.approx(4 / 3 * math.pi * 8.0**3, rel=0.06)
     np.testing.assert_allclose(np.argwhere(mask).mean(axis=0), ras_to_volume_index(np.array(centre), voxel), atol=0.3)
     assert mask[tuple(np.round(ras_to_volume_index(np.array(centre), voxel)).astype(int))]  # filled, not a shell
-    both = lung_mask_volume([sphere(centre, 8.0), sphere((-10.0, -15.0, -5.0), 4.0)], shape, voxel)
+    both = lung_mask_volume([sphere(centre, 8.0), sphere((-10.0, -15.0, -5.0), 4.0)], shape, voxel, surface=False)
     assert np.count_nonzero(both) > np.count_nonzero(mask) and np.all(both[mask])
+
+
+def test_surface_voxelization_adds_the_shell_the_surface_crosses():
+    """Every voxel the sphere's surface crosses is added, and nothing farther than a voxel's half-diagonal."""
+    shape, voxel, centre, radius = (40, 50, 30), 1.0, np.array((-25.0, -15.0, -20.0)), 8.0
+    inside = lung_mask_volume(sphere(tuple(centre), radius), shape, voxel, surface=False)
+    filled = lung_mask_volume(sphere(tuple(centre), radius), shape, voxel)
+    distance = np.linalg.norm(np.argwhere(filled) - ras_to_volume_index(centre, voxel), axis=1)
+    assert np.all(filled[inside]) and filled.sum() > inside.sum() * 1.15
+    assert distance.max() <= radius + 0.5 * math.sqrt(3) + 0.05
+    grid = np.indices(shape).reshape(3, -1).T
+    near = np.abs(np.linalg.norm(grid - ras_to_volume_index(centre, voxel), axis=1) - radius) < 0.3
+    assert filled.reshape(-1)[near].all()  # voxels whose centre is on the surface
 
 
 def test_lung_mask_agrees_with_the_vtk_stencil():
@@ -198,7 +211,7 @@ def test_lung_mask_agrees_with_the_vtk_stencil():
     shape = (30, 36, 26)
     for centre, radius in (((-18.3, -12.7, -15.1), 9.6), ((-2.0, -24.0, -27.0), 7.0), ((-60.0, -5.0, -5.0), 4.0)):
         mesh = sphere(centre, radius)
-        mine = lung_mask_volume(mesh, shape, 1.0)
+        mine = lung_mask_volume(mesh, shape, 1.0, surface=False)
         assert np.count_nonzero(mine ^ voxelize_mesh(mesh, shape, 1.0)) <= 0.01 * max(np.count_nonzero(mine), 1)
     assert not lung_mask_volume(sphere((-60.0, -5.0, -5.0), 4.0), shape, 1.0).any()  # outside the volume
 

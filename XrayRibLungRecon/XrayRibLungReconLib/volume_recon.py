@@ -462,9 +462,35 @@ def voxelize_closed_mesh(mesh, shape, voxel_mm: float) -> np.ndarray:
     return mask
 
 
-def lung_mask_volume(lung_mesh, shape, voxel_mm: float) -> np.ndarray:
-    """Filled bool frame mask ``[i, j, k]`` of ``shape``: voxels whose centre lies inside the
-    closed lung mesh (``vtkPolyData`` in frame RAS mm, or a list of them, e.g. one per lung)."""
+SURFACE_SAMPLE_VOXELS = 0.5  # triangle sampling step of the surface voxelization (voxels)
+
+
+def surface_voxels(mesh, shape, voxel_mm: float) -> np.ndarray:
+    """Bool frame mask of the voxels a mesh's surface passes through (RAS mm mesh): every
+    triangle sampled on a barycentric grid no coarser than half a voxel."""
+    from .geometry import ras_to_volume_index
+    from .scores import _triangles, _triangulate
+
+    points, triangles = _triangles(_triangulate(mesh))
+    corners = [ras_to_volume_index(points, voxel_mm)[triangles[:, n]] for n in range(3)]
+    longest = np.max([np.linalg.norm(corners[n] - corners[n - 1], axis=1) for n in range(3)], axis=0)
+    steps = np.maximum(np.ceil(longest / SURFACE_SAMPLE_VOXELS).astype(np.int64), 1)
+    mask = np.zeros(shape, bool)
+    for n in np.unique(steps):
+        a, b, c = (corner[steps == n] for corner in corners)
+        u, w = np.nonzero(np.add.outer(np.arange(n + 1), np.arange(n + 1)) <= n)
+        samples = a[:, None] + (u / n)[None, :, None] * (b - a)[:, None] + (w / n)[None, :, None] * (c - a)[:, None]
+        ijk = np.rint(samples.reshape(-1, 3)).astype(np.int64)
+        ijk = ijk[np.all((ijk >= 0) & (ijk < np.asarray(shape)), axis=1)]
+        mask[ijk[:, 0], ijk[:, 1], ijk[:, 2]] = True
+    return mask
+
+
+def lung_mask_volume(lung_mesh, shape, voxel_mm: float, surface: bool = True) -> np.ndarray:
+    """Filled bool frame mask ``[i, j, k]`` of ``shape`` of the closed lung mesh (``vtkPolyData``
+    in frame RAS mm, or a list of them, e.g. one per lung): the paper's filled surface
+    voxelization, i.e. the voxels whose centre lies inside plus (``surface``) every voxel the
+    surface passes through, so no lung voxel at the boundary is clipped away."""
     from vtkmodules.vtkCommonDataModel import vtkPolyData
 
     v = check_spacing(voxel_mm, "voxel spacing")[0]
@@ -481,6 +507,8 @@ def lung_mask_volume(lung_mesh, shape, voxel_mm: float) -> np.ndarray:
         if mesh.GetNumberOfPoints() == 0 or mesh.GetNumberOfPolys() == 0:
             raise MaskError(f"lung mesh {number} has no triangles: nothing to fill")
         mask |= voxelize_closed_mesh(mesh, shape, v)
+        if surface:
+            mask |= surface_voxels(mesh, shape, v)
     return mask
 
 
