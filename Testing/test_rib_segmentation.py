@@ -153,3 +153,16 @@ def test_proposed_seeds_lie_in_ribs(phantom):
     assert inside >= 0.75 * len(seeds)
     with pytest.raises(MaskError):
         propose_rib_seeds(image, SPACING, np.zeros(SHAPE, bool))
+
+
+def test_the_path_turns_at_the_lateral_arc_instead_of_running_down_the_chest_wall(phantom):
+    """A bright band continues from rib 3's lateral arc 90 mm down the chest wall (the lung's edge and
+    the arcs of the ribs below look like this): the rib turns toward the front at its arc."""
+    image, truth, lung = phantom
+    seed = lateral_seeds(truth)["L3"]
+    rows, cols = np.mgrid[0:SHAPE[0], 0:SHAPE[1]].astype(float)
+    wall = (rows > seed[0]) & (rows < seed[0] + 45) & (np.abs(cols - seed[1]) <= 2.5)
+    mask = segment_ribs(image + 0.25 * wall, SPACING, {"L3": seed}, lung_mask=lung)["rib_left_3"]
+    lowest = np.nonzero(mask[:, int(seed[1]) - 2:int(seed[1]) + 3].any(axis=1))[0].max()
+    assert (lowest - seed[0]) * SPACING < 60  # without the arc rule: 75 mm down the wall
+    assert dice(mask, truth["rib_left_3"]) > 0.6

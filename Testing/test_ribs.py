@@ -56,6 +56,34 @@ def test_known_measurements():
     assert document["inter_rib_distances"]["left_1_2"]["mm"] == pytest.approx(12.5)
 
 
+def test_a_rib_whose_anterior_part_rises_keeps_its_posterior_innermost_pixel():
+    """A steep first rib: out and down from the spine to the lateral arc, then its anterior part back up
+    toward the sternum, above the lateral-most row. The posterior part is found along the mask (geodesic
+    from its higher end), so R runs to the posterior medial end (col 155), not to the anterior one (140)."""
+    mask = np.zeros(SHAPE, bool)
+    for col in range(155, 201):  # posterior part: rows 20 -> 60
+        row = int(round(20 + (col - 155) * 40 / 45))
+        mask[row:row + 8, col] = True
+    mask[60:70, 193:201] = True  # the lateral arc
+    for col in range(140, 194):  # anterior part: back medially and up to row 45
+        row = int(round(62 - (193 - col) * 17 / 53))
+        mask[row:row + 6, col] = True
+    rib = measure_ribs({"rib_left_1": mask}, 0.5).ribs["rib_left_1"]
+    assert rib.outermost_px[1] == 200
+    assert rib.innermost_posterior_px[1] == 155
+    assert rib.rib_radius_px == pytest.approx(45 - rib.bone_radius_px)
+
+
+def test_lateral_point_and_sr_ignore_a_one_pixel_bump_and_specks():
+    masks = synthetic_ribs()
+    bumped = masks["rib_left_2"].copy()
+    bumped[50, 221] = True  # one pixel sticks out of the arc (rows 45-84, cols 212-220)
+    bumped[120, 250] = True  # a speck further out: not part of the rib
+    rib = measure_ribs({"rib_left_2": bumped}, 0.5).ribs["rib_left_2"]
+    assert abs(rib.outermost_px[0] - 65) <= 1  # still the middle of the arc's outer edge
+    assert rib.bone_radius_px == pytest.approx(4.5)  # the arc's run, not the bump's
+
+
 def test_cut_off_and_tiny_ribs_are_reported_and_left_out():
     masks = synthetic_ribs()
     cut = np.zeros(SHAPE, bool)

@@ -27,7 +27,7 @@ import argparse
 import time
 
 import numpy as np
-from scipy import ndimage
+from benchmark_lateral_borders import outline_disk_closing  # same folder
 
 from XrayRibLungReconLib import scores
 from XrayRibLungReconLib.errors import XrayReconError
@@ -43,7 +43,6 @@ SWEEP = [(0.7, 0.0, 0.0), (1.0, 0.0, 0.0), (1.4, 0.0, 0.0), (1.0, 8.0, 0.02), (1
 QUICK = [(1.0, 0.0, 0.0), (1.4, -8.0, 0.03)]
 JITTER_MM = 3.0
 MIN_LUNG_RIB_MM2 = 100.0
-LEVEL_MM = 23.0
 
 
 def jittered(seeds, spacing, rng):
@@ -89,17 +88,10 @@ def measurement_errors(masks, truth, spacing):
 
 
 def true_border(cage, rows, rear, spacing):
-    """The rib cage outline's column per row (rear-most / front-most), dips filled over one level."""
-    extreme = np.full(cage.shape[0], np.nan)
-    for row in range(cage.shape[0]):
-        cols = np.nonzero(cage[row])[0]
-        if cols.size:
-            extreme[row] = cols.max() if rear else cols.min()
-    size = max(3, int(LEVEL_MM / spacing))
-    filled = np.where(np.isfinite(extreme), extreme, -np.inf if rear else np.inf)
-    filled = ndimage.maximum_filter1d(filled, size) if rear else ndimage.minimum_filter1d(filled, size)
-    filled[~np.isfinite(filled)] = np.nan
-    return filled[np.asarray(rows, int)]
+    """The rib cage outline's column per row (rear-most / front-most) after closing the cage with a
+    disk of one rib level's radius, so the gaps between ribs are filled without moving a sloped
+    border (a running extreme along the rows shifted it outward by slope x half a level)."""
+    return outline_disk_closing(cage, rear, spacing)[np.asarray(rows, int)]
 
 
 def border_distances(points, truth_points, cage, spacing):

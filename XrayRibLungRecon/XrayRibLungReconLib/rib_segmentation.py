@@ -18,7 +18,11 @@ around its lateral arc by its two nearly parallel edges:
    to the lateral arc, then falls along the anterior part (direction prior). The path
    maximises the summed edge-pair response with the normal of each step, passes within
    ``seed_tolerance_mm`` of the seed, and may only start falling in the lateral arc's
-   sector. Steps are limited in slope and penalised by it. A seed well inside the lung
+   sector. The rising part must end (the rib turn back toward the front) by
+   ``arc_max_angle_deg`` below the centre or ``arc_below_seed_deg`` below the seed: a click is
+   on the lateral arc, and without this the path runs on down the chest wall (the lung's edge
+   and the overlapping arcs of the ribs below) instead of turning into the anterior part.
+   Steps are limited in slope and penalised by it. A seed well inside the lung
    (on the posterior part) gets centres tried down to two rib levels below it.
 3. **Ribs of one side together** (``joint_fit``): the ribs of a side are an ordered family.
    Every rib's polar problem gives one best path per medial-end radius; the paths of all the
@@ -75,7 +79,7 @@ class RibSegmentationOptions:
     radial_step_mm: float = 1.0  # radial resolution of the path
     max_slope: float = 1.5  # largest radial change per step, relative to the step's arc length
     slope_penalty: float = 0.2  # cost of a step's slope squared
-    seed_tolerance_mm: float = 4.0  # the path passes this close to the seed (less than a rib half-height)
+    seed_tolerance_mm: float = 2.0  # the path passes this close to the seed (well within a rib half-height)
     turn_sector_deg: float = 25.0  # the lateral arc (where the path may turn) starts this far above the centre
     drop_ratio: tuple = (0.25, 1.1)  # medial end's height above the lateral arc / lateral reach, for one rib
     level_spacing_mm: tuple = (12.0, 36.0)  # vertical distance between medial ends of consecutive ribs
@@ -83,7 +87,7 @@ class RibSegmentationOptions:
     first_rib_rise: float = 0.7  # rib 1's medial end may be this many levels above its rung
     missing_rib_penalty: float = 20.0  # score of a rib with no path on its rung
     medial_gap_mm: float = 30.0  # the rib is hidden by the spine closer than this to the midline
-    fade_ratio: float = 0.3  # the anterior part ends where the response falls below this share
+    fade_ratio: float = 0.1  # the anterior part ends where the response falls below this share
     max_anterior_drop: float = 0.5  # and at most this far below the lateral arc, in units of lateral reach
     height_smoothing: int = 7  # median window (path steps) of the half-height along the rib
     recentre: bool = False  # a second pass about the lateral arc found by the first
@@ -94,7 +98,9 @@ class RibSegmentationOptions:
     joint_fit: bool = True  # choose the paths of one side's ribs together (ordered, non-overlapping)
     joint_spacing_mm: tuple = (18.0, 45.0)  # vertical distance between consecutive ribs' posterior parts
     joint_upper_spacing_mm: tuple = (-30.0, 2.0, 8.0, 12.0)  # its least value below ribs 1-4 (they crowd)
-    joint_compare_share: float = 0.7  # compared out to this share of the shorter rib's lateral reach
+    arc_max_angle_deg: float = 5.0  # the posterior part (radius rising) ends this far below the centre at most
+    arc_below_seed_deg: float = 5.0  # or this far below the seed's polar angle
+    joint_compare_share: float = 0.5  # compared out to this share of the shorter rib's lateral reach
 
 
 @dataclass
@@ -262,7 +268,7 @@ def _polar_problem(features, spacing_mm, centre, side, max_radius_px, options) -
     return _PolarProblem(centre, sign, phis, radii, steps, gain, half, normal_row, normal_col, response)
 
 
-def _score_to_go(problem: _PolarProblem, constraints: dict, turn_k: int):
+def _score_to_go(problem: _PolarProblem, constraints: dict, turn_k: int, last_rising_k: int | None = None):
     """Best path score from every start radius at -90 deg (dynamic programming from the
     anterior end back), with its forward pointers. Phase 0: radius rising (posterior part),
     phase 1: falling (anterior part), entered at or after ``turn_k``."""
@@ -291,6 +297,8 @@ def _score_to_go(problem: _PolarProblem, constraints: dict, turn_k: int):
                     better = candidate > best
                     best[better], arg[better], arg_phase[better] = candidate[better], target[better], next_phase
             value[k, phase], nxt[k, phase], nxt_phase[k, phase] = best, arg, arg_phase
+        if last_rising_k is not None and k > last_rising_k:
+            value[k, 0] = -np.inf  # below the lateral arc the rib runs back toward the front, not down the wall
         if k in constraints:
             value[k][:, ~constraints[k]] = -np.inf
     return value, nxt, nxt_phase
@@ -350,7 +358,9 @@ def _solve_rib(features, spacing_mm, key, seed, midline, centre_row, options, la
             band_radius = np.hypot(band_point[0] - centre[0], band_point[1] - centre[1])
             constraints[band_k] = np.abs(problem.radii - band_radius) <= options.seed_tolerance_mm / spacing_mm
     turn_k = int(np.searchsorted(problem.phis, min(-np.deg2rad(options.turn_sector_deg), seed_phi)))
-    value, nxt, nxt_phase = _score_to_go(problem, constraints, turn_k)
+    last_rising = np.deg2rad(max(options.arc_max_angle_deg, np.rad2deg(seed_phi) + options.arc_below_seed_deg))
+    last_rising_k = int(np.searchsorted(problem.phis, last_rising))
+    value, nxt, nxt_phase = _score_to_go(problem, constraints, turn_k, last_rising_k)
     start = value[0, 0].copy()
     drop = problem.radii / reach
     start[(drop < options.drop_ratio[0]) | (drop > options.drop_ratio[1])] = -np.inf

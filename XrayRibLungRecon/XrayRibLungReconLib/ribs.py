@@ -3,13 +3,20 @@
 From any set of rib masks (one per rib, named ``rib_left_<n>`` / ``rib_right_<n>``;
 the patient's left ribs are on the image's right):
 
-- ``l[i,i+1]`` / ``r[i,i+1]``: vertical distance between the lateral-most pixels of
+- ``l[i,i+1]`` / ``r[i,i+1]``: vertical distance between the lateral-most points of
   consecutive ribs on the left / right side;
 - ``rbar``: the mean of all those distances (the scale unit of later stages);
-- ``Sr[i]``: half the rib's thickness at its lateral-most pixel (the run from that pixel
-  inward along the row while still in the rib);
+- ``Sr[i]``: half the rib's thickness at its lateral-most point (the run from the outermost
+  pixel inward along the row while still in the rib);
 - ``R[i]``: horizontal distance from the innermost pixel of the rib's posterior part
-  (above its lateral-most point, near the spine) to its lateral-most pixel, minus ``Sr[i]``.
+  (near the spine) to its lateral-most pixel, minus ``Sr[i]``.
+
+Robust to the pixel noise of real masks: the rib is the mask's largest piece; its
+lateral-most point is the middle of the rows reaching within ``LATERAL_TOLERANCE_MM`` of
+the lateral-most column (along a steep arc, a single pixel more would move one row far),
+and ``Sr`` the median run over those rows; the posterior part is found along the mask by
+geodesic distance from its higher end (``posterior_part``), not by a row test, which takes a
+steep first rib's anterior part for its posterior part.
 
 Pixels and mm are both given, with the anchor pixels each value came from. A rib too
 small, or cut off by the image edge at its lateral-most point, is reported and left out.
@@ -24,12 +31,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from scipy import ndimage
 
 from .errors import MaskError
 from .geometry import check_spacing
 
 RIB_NAME = re.compile(r"^rib_(left|right)_(\d+)$")
 MIN_RIB_AREA_MM2 = 50.0  # smaller masks are specks, not ribs
+LATERAL_TOLERANCE_MM = 4.0  # rows reaching this close to the lateral-most column share the lateral-most point
 
 
 def rib_name(side: str, number: int) -> str:
@@ -107,34 +116,97 @@ def _skipped_text(skipped: dict) -> str:
     return "; ".join(f"{k}: {v}" for k, v in skipped.items()) or "no usable rib masks"
 
 
+def _largest_component(mask: np.ndarray) -> np.ndarray:
+    """The rib is its largest 8-connected piece (specks and stray fragments are left out)."""
+    labels, count = ndimage.label(mask, structure=np.ones((3, 3), bool))
+    if count <= 1:
+        return mask
+    sizes = np.bincount(labels.ravel())[1:]
+    return labels == 1 + int(np.argmax(sizes))
+
+
+def _inward_runs(mask: np.ndarray, rows: np.ndarray, side: str) -> tuple[np.ndarray, np.ndarray]:
+    """Per row: the rib's outermost column and the column where the run inward from it leaves the rib."""
+    outer, inner = np.zeros(len(rows), int), np.zeros(len(rows), int)
+    for i, row in enumerate(rows):
+        cols = np.nonzero(mask[row])[0]
+        if side == "left":  # lateral = larger column; walk toward smaller columns
+            gaps = np.nonzero(np.diff(cols[::-1]) != -1)[0]
+            run = cols[::-1][: (gaps[0] + 1) if gaps.size else len(cols)]
+        else:
+            gaps = np.nonzero(np.diff(cols) != 1)[0]
+            run = cols[: (gaps[0] + 1) if gaps.size else len(cols)]
+        outer[i], inner[i] = run[0], run[-1]
+    return outer, inner
+
+
+def _geodesic(mask: np.ndarray, start) -> np.ndarray:
+    """Geodesic distance (px) inside ``mask`` from pixel ``start``; inf where it cannot be reached."""
+    from skimage.graph import MCP_Geometric
+
+    distance, _ = MCP_Geometric(np.where(mask, 1.0, np.inf)).find_costs([tuple(int(v) for v in start)])
+    distance[~mask] = np.inf
+    return distance
+
+
+def posterior_part(mask: np.ndarray, outermost: tuple[int, int]) -> np.ndarray:
+    """The rib's posterior part: the pixels geodesically (inside the mask) nearer to its posterior end
+    than its outermost pixel is. The two ends are those of the mask's geodesic diameter; the higher one
+    is posterior (ribs descend from the spine to the front). Unlike a row test, this follows a steep
+    first rib or a rib whose anterior part rises above its lateral arc."""
+    rows, cols = np.nonzero(mask)
+    r0, c0 = rows.min(), cols.min()
+    crop = mask[r0:rows.max() + 1, c0:cols.max() + 1]
+    outer = (outermost[0] - r0, outermost[1] - c0)
+    from_outer = _geodesic(crop, outer)
+    reached = np.isfinite(from_outer)
+    end_a = np.unravel_index(int(np.argmax(np.where(reached, from_outer, -1))), crop.shape)
+    from_a = _geodesic(crop, end_a)
+    end_b = np.unravel_index(int(np.argmax(np.where(reached, from_a, -1))), crop.shape)
+    distance = from_a if end_a[0] <= end_b[0] else _geodesic(crop, end_b)
+    part = np.zeros_like(mask)
+    part[r0:rows.max() + 1, c0:cols.max() + 1] = reached & (distance <= distance[outer])
+    return part
+
+
 def measure_rib(mask: np.ndarray, name: str, spacing_mm: float) -> RibMeasurement:
-    """The measurements of one rib mask; ``MaskError`` says why a rib cannot be measured."""
+    """The measurements of one rib mask (its largest piece); ``MaskError`` says why a rib cannot be measured.
+
+    The lateral-most point is the middle of the rows whose outermost pixel lies within
+    ``LATERAL_TOLERANCE_MM`` of the mask's lateral-most column (along a steep arc one pixel more or
+    less would move a single row far); ``Sr`` is half the median run inward from the outermost pixel
+    over those rows; ``R`` is measured to the innermost pixel of the posterior part (``posterior_part``).
+    """
     side, _ = parse_rib_name(name)
+    mask = _largest_component(mask)
     rows, cols = np.nonzero(mask)
     if rows.size * spacing_mm ** 2 < MIN_RIB_AREA_MM2:
         raise MaskError(f"{name}: mask of {rows.size} px is too small to be a rib")
     # the patient's left ribs are on the image's right: lateral = larger column
+    sign = 1 if side == "left" else -1
     lateral_col = cols.max() if side == "left" else cols.min()
     if (side == "left" and lateral_col >= mask.shape[1] - 1) or (side == "right" and lateral_col <= 0):
         raise MaskError(f"{name}: cut off by the image edge at its lateral-most point")
-    at_edge = rows[cols == lateral_col]
-    outer_row = int(np.floor(np.median(at_edge) + 0.5))  # halves round up, consistently
-    if not mask[outer_row, lateral_col]:
-        outer_row = int(at_edge[np.argmin(np.abs(at_edge - outer_row))])
-    step = -1 if side == "left" else 1  # inward, toward the spine
-    col = lateral_col
-    while 0 <= col + step < mask.shape[1] and mask[outer_row, col + step]:
-        col += step
-    thickness = abs(col - lateral_col) + 1
-    bone_radius = 0.5 * thickness
-    posterior = rows <= outer_row + bone_radius  # ribs run down from the spine to the lateral arc
-    post_cols = cols[posterior]
-    inner_col = post_cols.min() if side == "left" else post_cols.max()
-    inner_row = int(np.median(rows[posterior][post_cols == inner_col]))
-    rib_radius = abs(lateral_col - inner_col) - bone_radius
+    tolerance = max(1.0, LATERAL_TOLERANCE_MM / spacing_mm)
+    mask_rows = np.unique(rows)
+    outer_cols, inner_cols = _inward_runs(mask, mask_rows, side)
+    near = sign * (lateral_col - outer_cols) <= tolerance
+    lateral_rows = mask_rows[near]
+    middle = int(np.floor(np.median(lateral_rows) + 0.5))  # halves round up, consistently
+    pick = int(np.argmin(np.abs(lateral_rows - middle)))
+    outer_row = int(lateral_rows[pick])
+    outer_col = int(outer_cols[near][pick])
+    thickness = np.abs(outer_cols[near] - inner_cols[near]) + 1
+    bone_radius = 0.5 * float(np.median(thickness))
+    run_end = int(inner_cols[near][pick])
+    posterior = posterior_part(mask, (outer_row, outer_col))
+    p_rows, p_cols = np.nonzero(posterior)
+    inner_col = p_cols.min() if side == "left" else p_cols.max()
+    inner_row = int(np.median(p_rows[p_cols == inner_col]))
+    rib_radius = abs(outer_col - inner_col) - bone_radius
     if rib_radius <= 0:
         raise MaskError(f"{name}: no posterior part medial to its lateral-most point")
-    return RibMeasurement(name, (outer_row, int(lateral_col)), (outer_row, int(col)), (inner_row, int(inner_col)),
+    return RibMeasurement(name, (outer_row, outer_col), (outer_row, run_end), (inner_row, int(inner_col)),
                           float(bone_radius), float(rib_radius))
 
 
