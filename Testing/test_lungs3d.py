@@ -205,6 +205,71 @@ def test_lateral_field_carves_the_support():
         assert carved.volumes_ml[side] < 0.7 * full.volumes_ml[side]
 
 
+def test_depth_fraction_runs_from_front_to_back_of_each_line():
+    cage = np.zeros((1, 1, 10), bool)
+    cage[:, :, 2:8] = True  # 6 voxels deep
+    depth = lungs3d.depth_fraction(cage)[0, 0]
+    assert depth[2] == pytest.approx(0.5 / 6) and depth[7] == pytest.approx(5.5 / 6)
+    assert np.all(np.diff(depth[2:8]) > 0)
+
+
+def test_medial_distance_is_measured_toward_the_midline_of_each_side():
+    region = np.zeros((2, 12), bool)
+    region[0, 5:9] = True  # row 1 has no region
+    left = lungs3d.medial_distance_mm(region, "left", 2.0)  # the left lung's medial side is smaller j
+    assert left[0, 3] == pytest.approx(4.0) and left[0, 6] == 0.0 and np.isinf(left[0, 10])
+    right = lungs3d.medial_distance_mm(region, "right", 2.0)
+    assert right[0, 10] == pytest.approx(4.0) and np.isinf(right[0, 3])
+    assert np.isinf(left[1]).all() and np.isinf(right[1]).all()
+
+
+def test_anterior_wedge_widens_the_field_medially_in_front_only():
+    grid = lungs3d.work_grid(FRAME, 2.0)  # voxels = PA px; cage k 10..89 (A -20..-180)
+    cage = lungs3d.hull_mask(lungs3d.cage_hull(cage_points()), grid)
+    right = disk_mask(FRAME.pa_shape, (50, 35), 15)  # medial edge (larger j) at column 50 in row 50
+    wedge = lungs3d.anterior_medial_wedge(right, "right", FRAME, grid, cage, 25.0, 0.35)
+    assert wedge[50, 60, 11]  # 20 mm medial at the front
+    assert not wedge[50, 63, 11]  # 26 mm: beyond the reach
+    assert not wedge[50, 55, 40]  # deeper than 35 % of the cage
+    assert wedge[50, 35, 11]  # the field itself
+    assert not wedge[50, 15, 11] and not wedge[20, 45, 11]  # lateral of the field / rows without the field
+
+
+def test_pa_field_rays_reach_below_the_lateral_fields_dome():
+    lateral = np.zeros(FRAME.lateral_shape, bool)
+    lateral[10:70, 10:90] = True
+    lateral[40:70, 30:70] = False  # the dome's top seen from the side, at mid depth
+    off = lungs3d.LungOptions(pa_rays_below_dome=False, anterior_medial_mm=0.0)
+    on = lungs3d.LungOptions(anterior_medial_mm=0.0)
+    below = lungs3d.reconstruct_lungs(two_lung_mask(), cage_points(), FRAME, options=on, lateral_lung_mask=lateral)
+    cut = lungs3d.reconstruct_lungs(two_lung_mask(), cage_points(), FRAME, options=off, lateral_lung_mask=lateral)
+    q, p = _mask_of(below, "right"), _mask_of(cut, "right")
+    assert q[55, 35, 50] and not p[55, 35, 50]  # in the PA field (rows 35..65), under the lateral dome
+    assert not q[75, 35, 50]  # not below the PA field
+    assert below.volumes_ml["right"] > 1.1 * cut.volumes_ml["right"]
+
+
+def test_anterior_wedge_needs_the_lateral_field():
+    lateral = np.zeros(FRAME.lateral_shape, bool)
+    lateral[10:90, 5:95] = True
+    wedge = lungs3d.reconstruct_lungs(two_lung_mask(), cage_points(), FRAME, lateral_lung_mask=lateral)
+    none = lungs3d.reconstruct_lungs(two_lung_mask(), cage_points(), FRAME, lateral_lung_mask=lateral,
+                                     options=lungs3d.LungOptions(anterior_medial_mm=0.0))
+    assert _mask_of(wedge, "right")[50, 57, 12] and not _mask_of(none, "right")[50, 57, 12]
+    without_lateral = lungs3d.reconstruct_lungs(two_lung_mask(), cage_points(), FRAME)
+    assert not _mask_of(without_lateral, "right")[50, 57, 12]
+
+
+def test_surface_level_below_a_half_moves_the_surface_outward():
+    lateral = np.zeros(FRAME.lateral_shape, bool)
+    lateral[10:90, 5:95] = True
+    default = lungs3d.reconstruct_lungs(two_lung_mask(), cage_points(), FRAME, lateral_lung_mask=lateral)
+    boundary = lungs3d.reconstruct_lungs(two_lung_mask(), cage_points(), FRAME, lateral_lung_mask=lateral,
+                                         options=lungs3d.LungOptions(surface_level=0.5))
+    for side in lungs3d.SIDES:  # with a lateral field the default level is LEVEL_WITH_LATERAL (< 0.5)
+        assert default.volumes_ml[side] > 1.01 * boundary.volumes_ml[side]
+
+
 @pytest.mark.parametrize("mask, points, match", [
     (np.zeros(FRAME.pa_shape, bool), cage_points(), "empty"),
     (np.ones((10, 10), bool), cage_points(), "shape"),
@@ -229,6 +294,12 @@ def test_bad_options_and_lateral_mask_are_named():
         lungs3d.LungOptions(heart_sides=("middle",))
     with pytest.raises(GeometryError, match="bottom_margin_mm"):
         lungs3d.LungOptions(bottom_margin_mm=-1.0)
+    with pytest.raises(GeometryError, match="surface_level"):
+        lungs3d.LungOptions(surface_level=1.0)
+    with pytest.raises(GeometryError, match="anterior_medial_mm"):
+        lungs3d.LungOptions(anterior_medial_mm=-5.0)
+    with pytest.raises(GeometryError, match="anterior_medial_fraction"):
+        lungs3d.LungOptions(anterior_medial_fraction=1.5)
     with pytest.raises(MaskError, match="lateral lung mask"):
         lungs3d.reconstruct_lungs(two_lung_mask(), cage_points(), FRAME, lateral_lung_mask=np.ones((5, 5), bool))
 

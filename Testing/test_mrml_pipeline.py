@@ -133,7 +133,13 @@ def test_offscreen_3d_view_shows_ribs_lungs_and_the_clipped_volume(stages):
 
 
 def test_the_reduction_slider_only_refines_again(stages):
+    """The slider refines the stage's own unrefined lungs (the support, not the paper's intersection)."""
+    from XrayRibLungReconLib.lungs3d import LungOptions, mesh_volume_ml
+
     logic, nodes = stages
+    again = logic.refineLungs(LungOptions().reduction)
+    for side in ("left", "right"):
+        assert mesh_volume_ml(again[side]) == pytest.approx(nodes["lung_models"].volumes_ml[side], rel=1e-6)
     fine = logic.refineLungs(0.1)["left"].GetNumberOfPoints()
     refined = logic.refineLungs(0.9)
     assert nodes["left"].GetPolyData() is refined["left"]

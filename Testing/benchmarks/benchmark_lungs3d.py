@@ -13,8 +13,12 @@ Inputs per case:
   ``LungOptions`` (heart's notch in front, posterior recess below the field, paravertebral band);
 - ``support/field+lat``: the same with the true lateral lung field (``lung_mask_lateral``);
 - ``plain/field+lat``: the paper's construction cut by the lateral field as well;
+- ``prev support/f+lat``: the support as it was before the anterior wedge and the dome-free PA rays
+  (``anterior_medial_mm=0, pa_rays_below_dome=False, surface_level=0.5``), for the before/after comparison;
 - ``e2e/...``: end to end from the images: lung fields by ``segment_lung_fields``, ribs by
-  ``segment_ribs`` from the simulated user's seeds, lateral borders from the simulated clicks.
+  ``segment_ribs`` from the simulated user's seeds, lateral borders from the simulated clicks;
+  ``e2e support/f+autolat`` adds the automatic lateral lung field (``segment_lateral_lung_field``,
+  as the pipeline does by default).
 
 Rib-cage interior points: the real rib stage (``rib_cage.reconstruct_rib_cage`` from the true
 rib masks, their measurements and the true lateral border points); ``stand-in`` rows use the
@@ -22,7 +26,9 @@ voxels of the true 3D ribs instead (a dev stand-in: the hull of the true ribs).
 
 Scores per stage (intersection = the paper's Boolean result, final = refined output):
 Dice and Jaccard with the CT's lungs (both lungs, mean of left/right), mean and 95 %
-surface distance (mm), volume error (%); for the support inputs, where the mean distance
+surface distance (mm), volume error (%), and voxel-wise (both lungs together, final rows) the
+fraction of our lung mask inside the CT lungs (``inside``) and of the CT lungs covered (``cover``);
+for the support inputs, where the mean distance
 comes from (``distance_by_region``: height x medial/lateral, mean mm and share). Then:
 the Boolean engines (manifold3d vs VTK: time, success, watertight result, Dice), the
 refinement reduction sweep that sets the default (the reduction with the best mean Dice over
@@ -50,18 +56,32 @@ from XrayRibLungReconLib.simulation import SimulationSettings, load_ct, simulate
 CASES = [(1.0, 0.0, 0.0), (1.4, 5.0, 0.02), (0.7, -5.0, 0.0)]
 QUICK = [(1.0, 0.0, 0.0)]
 REDUCTIONS = (0.0, 0.5, 0.7, 0.8, 0.9, 0.95)
+PREVIOUS = {"method": "support", "anterior_medial_mm": 0.0, "pa_rays_below_dome": False,
+            "surface_level": 0.5}  # the support's defaults before the anterior wedge, dome-free rays and level
 DICE_TOLERANCE = 0.001  # the default is the largest reduction within this of the best mean Dice (smoother)
 
 
-def lung_scores(meshes: dict, sim) -> dict:
-    """Both lungs against the truth: mean Dice/Jaccard/distances of the two sides, total volume error."""
+def lung_scores(meshes: dict, sim, voxelwise: bool = False) -> dict:
+    """Both lungs against the truth: mean Dice/Jaccard/distances of the two sides, total volume error; with
+    ``voxelwise`` also the share of our lung voxels inside the CT lungs and of the CT lungs covered (both lungs)."""
     v = sim.meta["labels_3d"]["voxel_mm"]
     per = [volume_scores(meshes[side], sim.lungs_3d, v, label=lungs3d.LUNG_LABELS[side]) for side in lungs3d.SIDES]
     pred = sum(s["pred_volume_ml"] for s in per)
     truth = sum(s["truth_volume_ml"] for s in per)
-    return {"dice": np.mean([s["dice"] for s in per]), "jaccard": np.mean([s["jaccard"] for s in per]),
-            "msd": np.mean([s["mean_surface_distance_mm"] for s in per]),
-            "hd95": np.mean([s["hausdorff95_mm"] for s in per]), "vol_err": 100.0 * (pred / truth - 1.0)}
+    out = {"dice": np.mean([s["dice"] for s in per]), "jaccard": np.mean([s["jaccard"] for s in per]),
+           "msd": np.mean([s["mean_surface_distance_mm"] for s in per]),
+           "hd95": np.mean([s["hausdorff95_mm"] for s in per]), "vol_err": 100.0 * (pred / truth - 1.0)}
+    if voxelwise:
+        from XrayRibLungReconLib.scores import voxelize_mesh
+
+        ct = sim.lungs_3d > 0
+        ours = np.zeros(ct.shape, bool)
+        for side in lungs3d.SIDES:
+            ours |= voxelize_mesh(meshes[side], ct.shape, v)
+        both = np.count_nonzero(ours & ct)
+        out["inside"] = both / max(np.count_nonzero(ours), 1)
+        out["cover"] = both / max(np.count_nonzero(ct), 1)
+    return out
 
 
 def distance_by_region(meshes: dict, sim) -> str:
@@ -96,8 +116,9 @@ def distance_by_region(meshes: dict, sim) -> str:
 
 
 def row(case, inputs, stage, scores, seconds="") -> str:
+    voxelwise = f" {scores['inside']:6.3f} {scores['cover']:6.3f}" if "inside" in scores else ""
     return (f"{case:>16} {inputs:>24} {stage:>12} {scores['dice']:6.3f} {scores['jaccard']:6.3f} "
-            f"{scores['msd']:6.1f} {scores['hd95']:6.1f} {scores['vol_err']:+7.1f} {seconds:>8}")
+            f"{scores['msd']:6.2f} {scores['hd95']:6.1f} {scores['vol_err']:+7.1f} {seconds:>8}{voxelwise}")
 
 
 def stand_in_points(sim, count: int = 6000) -> np.ndarray:
@@ -115,12 +136,15 @@ def rib_stage_points(sim, rib_masks) -> np.ndarray:
 
 
 def end_to_end_inputs(sim):
-    """Lung fields and rib masks segmented from the simulated PA image (seeds as a user clicks them)."""
+    """Lung fields, rib masks and the lateral lung field segmented from the simulated images (seeds as a user
+    clicks them); the lateral field is None when its segmentation gives up."""
+    from XrayRibLungReconLib.lateral_lung_field import segment_lateral_lung_field_or_none
     from XrayRibLungReconLib.rib_segmentation import segment_ribs
 
     fields = segment_lung_fields(sim.pa)
     ribs = segment_ribs(sim.pa.pixels, sim.frame.spacing_mm, sim.rib_seeds, lung_mask=fields.mask)
-    return fields.mask, ribs
+    lateral = segment_lateral_lung_field_or_none(sim.lateral.pixels, sim.frame.spacing_mm, fields.mask, sim.frame)
+    return fields.mask, ribs, lateral
 
 
 def _one_engine(sim, points, engine, queue) -> None:
@@ -184,7 +208,7 @@ def main() -> None:
           f"subdivisions {options.subdivisions}, voxel {options.voxel_mm} mm, manifold3d "
           f"{'yes' if lungs3d.manifold3d is not None else 'NO'}")
     header = (f"{'case':>16} {'inputs':>24} {'stage':>12} {'dice':>6} {'jacc':>6} {'msd':>6} {'hd95':>6} "
-              f"{'vol%':>7} {'time s':>8}")
+              f"{'vol%':>7} {'time s':>8} {'inside':>6} {'cover':>6}")
     print(header, flush=True)
     results, engines, sweep, slider = Printing(), [], {r: [] for r in REDUCTIONS}, []
     for spacing, rotation, noise in QUICK if args.quick else CASES:
@@ -194,26 +218,34 @@ def main() -> None:
         start = time.perf_counter()
         points = rib_stage_points(sim, sim.rib_masks)
         rib_seconds = time.perf_counter() - start
+        lat = masks["lung_mask_lateral"]
         runs = [("plain/silhouette", masks["lung_mask_pa_any"], None, "plain", points),
                 ("plain/field", masks["lung_mask_pa"], None, "plain", points),
-                ("plain/field+lat", masks["lung_mask_pa"], masks["lung_mask_lateral"], "plain", points),
+                ("plain/field+lat", masks["lung_mask_pa"], lat, "plain", points),
                 ("support/field", masks["lung_mask_pa"], None, "support", points),
-                ("support/field+lat", masks["lung_mask_pa"], masks["lung_mask_lateral"], "support", points)]
+                ("prev support/f+lat", masks["lung_mask_pa"], lat, PREVIOUS, points),
+                ("support/field+lat", masks["lung_mask_pa"], lat, "support", points)]
         if not results:  # the dev stand-in, first case only
             runs += [("stand-in plain/field", masks["lung_mask_pa"], None, "plain", stand_in_points(sim)),
-                     ("stand-in support/f+lat", masks["lung_mask_pa"], masks["lung_mask_lateral"], "support",
-                      stand_in_points(sim))]
+                     ("stand-in support/f+lat", masks["lung_mask_pa"], lat, "support", stand_in_points(sim))]
         try:
-            e2e_mask, e2e_ribs = end_to_end_inputs(sim)
-            runs.append(("e2e support/field", e2e_mask, None, "support", rib_stage_points(sim, e2e_ribs)))
-            runs.append(("e2e plain/field", e2e_mask, None, "plain", runs[-1][4]))
+            e2e_mask, e2e_ribs, e2e_lat = end_to_end_inputs(sim)
+            e2e_points = rib_stage_points(sim, e2e_ribs)
+            runs.append(("e2e support/field", e2e_mask, None, "support", e2e_points))
+            if e2e_lat is not None:
+                runs.append(("e2e support/f+autolat", e2e_mask, e2e_lat, "support", e2e_points))
+            else:
+                results.append(f"{case:>16} the automatic lateral lung field gave up")
+            runs.append(("e2e plain/field", e2e_mask, None, "plain", e2e_points))
         except Exception as exc:  # report, keep benchmarking
             results.append(f"{case:>16} end to end failed: {type(exc).__name__}: {exc}")
         results.append(f"{case:>16} rib stage (interior points from true rib masks): {len(points)} points, "
                        f"{rib_seconds:.2f} s")
         for inputs, pa_mask, lat_mask, method, pts in runs:
+            run_options = lungs3d.LungOptions(**method) if isinstance(method, dict) else lungs3d.LungOptions(method)
+            method = run_options.method
             try:
-                models = lungs3d.reconstruct_lungs(pa_mask, pts, sim.frame, options=lungs3d.LungOptions(method=method),
+                models = lungs3d.reconstruct_lungs(pa_mask, pts, sim.frame, options=run_options,
                                                    lateral_lung_mask=lat_mask)
             except lungs3d.GeometryError as exc:
                 results.append(f"{case:>16} {inputs:>24} FAILED: {exc}")
@@ -225,12 +257,13 @@ def main() -> None:
             if method == "support":
                 results.append(row(case, inputs, "support", lung_scores(models.stages["support"], sim),
                                    f"{timing['support']:.2f}"))
-            results.append(row(case, inputs, "final", lung_scores(models.meshes, sim), f"{timing['total']:.2f}"))
+            results.append(row(case, inputs, "final", lung_scores(models.meshes, sim, voxelwise=True),
+                               f"{timing['total']:.2f}"))
             if inputs in ("support/field", "support/field+lat"):
                 results.append(distance_by_region(models.meshes, sim))
             if models.warnings:
                 results.append(f"{'':>16} warnings: {'; '.join(models.warnings)}")
-            if method == "support" and not inputs.startswith(("stand-in", "e2e")):
+            if inputs in ("support/field", "support/field+lat"):
                 raw = models.stages["support"]
                 refiners = {side: lungs3d.LungRefiner(raw[side], options.subdivisions) for side in lungs3d.SIDES}
                 for reduction in REDUCTIONS:

@@ -427,7 +427,7 @@ class XrayRibLungReconLogic(ScriptedLoadableModuleLogic):
                                                  LUNG_COLORS["lung_left"], 0.6)
         rightModelNode = mrml.polyDataToModelNode(lungs.meshes["right"], scene, "Right lung", rightModelNode,
                                                   LUNG_COLORS["lung_right"], 0.6)
-        raw = lungs.stages.get("intersection", {})
+        raw = lungs.unrefined
         self.lungRefiners = {side: LungRefiner(raw[side]) for side in ("left", "right") if side in raw}
         self.lungModelNodes = {"left": leftModelNode, "right": rightModelNode}
         for side, volume in lungs.volumes_ml.items():

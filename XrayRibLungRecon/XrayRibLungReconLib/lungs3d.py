@@ -23,11 +23,21 @@ of the depth (the heart sits anteriorly); continues each column below the field 
 back of the depth only, to 15 mm below the lung's own field (the posterior costophrenic
 recess behind the dome); widens the right field toward the spine over the back half
 (the paravertebral lung behind the mediastinum); and, when the lateral lung field is
-known, cuts it with the extruded lateral field. The voxels of the support inside the cage
-hull (``voxel_mm`` grid) are meshed by marching cubes after ``smoothing_mm`` of
-Gaussian smoothing, then refined like the intersection.
+known, cuts it with the extruded lateral field -- except from below along the drawn PA field's
+own rays: such a ray meets no organ below the diaphragm, while the lateral field's bottom is
+the higher dome of the two, so the lung beside the dome (the costophrenic recesses) lies below
+it -- and widens the drawn field medially in front, by 25 mm at the front of the cage tapering
+to 0 at 35 % of its depth (the anterior junction, where the lungs reach toward the midline in
+front of the mediastinum's widest part; cut by the lateral field, so only with one). The
+voxels of the support inside the cage hull (``voxel_mm`` grid) are meshed by marching cubes after ``smoothing_mm`` of
+Gaussian smoothing (at ``surface_level``, slightly outside the voxel boundary to make up for the
+smoothing's and the subdivision's shrinkage), then refined like the intersection.
 
-Tried and dropped (measured worse, benchmark cases): carving the right lung by a notch;
+Tried and dropped (measured worse, benchmark cases): a superellipse diaphragm dome inscribed in the
+box where both fields have ended (Dice -0.03 to -0.05); the same symmetric argument for the lateral
+field's rays below the PA field (Dice -0.01 to -0.03); a paravertebral band to a fixed distance from
+the cage's midline; a hilar carve of the convex fill at mid depth; an anterior band of constant width
+(the wedge is 0.1 mm better); carving the right lung by a notch;
 widening the left lung toward the spine; continuing the columns below the field over the
 whole depth without a lateral field (1.4-1.6 x the volume). Also a two-view tomography reading each ray's lung
 thickness from the image darkness. The display gamma is recovered from the images
@@ -75,6 +85,7 @@ SIDES = ("left", "right")
 LUNG_LABELS = {"left": 1, "right": 2}  # as in the truth lungs.nrrd
 ENGINES = ("manifold", "vtk")
 METHODS = ("support", "plain")
+LEVEL_WITH_LATERAL = 0.42  # the support's iso-level when the lateral field bounds it (LungOptions.surface_level)
 
 
 @dataclass
@@ -94,6 +105,11 @@ class LungOptions:
     depth_margin_mm: float = 5.0  # the extrusion reaches this far beyond the cage's depth
     voxel_mm: float = 2.5  # working grid of the support (2.0 measured no better, twice the time)
     smoothing_mm: float = 3.0  # Gaussian smoothing of the support before meshing
+    surface_level: float | None = None  # iso-level of the smoothed support (0.5: the voxel boundary; below 0.5 the
+    #   surface moves outward, about 0.6 mm at 0.42 with 3 mm smoothing). None: 0.42 with a lateral field, 0.5 without.
+    #   Measured on the benchmark sweep: the support bounded by the lateral field comes out small (smoothing and Loop
+    #   subdivision shrink the convex lung): 0.5 / 0.42 / 0.35 -> mean distance 5.04 / 4.96 / 4.95 mm, volume -9.9 /
+    #   -6.5 / -3.5 %; without a lateral field it comes out large already (0 to +19 %), and 0.42 added 3.7 points
     # beyond the paper, anatomical priors of the support (chosen on the benchmark's 3 cases of the one reference CT)
     heart_depth_fraction: float = 0.5  # the heart's notch (convex fill medial to the drawn field) is carved over
     #   this front fraction of the cage depth: the heart sits anteriorly, lung lies behind it
@@ -104,22 +120,33 @@ class LungOptions:
     posterior_down_fraction: float = 0.4  # the columns continue below the field over this back fraction of the
     #   depth (the posterior costophrenic recess lies below the dome, the anterior one does not)
     bottom_margin_mm: float | None = 15.0  # ... down to this far below the lung's own field bottom (None: no limit)
+    anterior_medial_mm: float = 25.0  # the drawn field widened medially by this at the front of the cage, tapering
+    #   to 0 at ``anterior_medial_fraction`` of the depth (the anterior junction: in front of the great vessels and
+    #   the heart the lungs reach toward the sternum's midline, further medially than the mediastinum's widest part)
+    anterior_medial_fraction: float = 0.35
+    pa_rays_below_dome: bool = True  # with a lateral field: the rays of the drawn PA field meet no organ below the
+    #   diaphragm, so there the lateral field only bounds the lung in front, behind and above, not from below (the
+    #   lateral field's bottom is the higher dome of the two, the lung beside the dome lies below it)
 
     def __post_init__(self):
         if self.method not in METHODS:
             raise GeometryError(f"lung method is {self.method!r} (must be one of {', '.join(METHODS)})")
         if self.engine not in ENGINES:
             raise GeometryError(f"Boolean engine is {self.engine!r} (must be one of {', '.join(ENGINES)})")
+        if self.surface_level is not None and not 0.0 < self.surface_level < 1.0:
+            raise GeometryError(f"lung option surface_level is {self.surface_level} (must be in (0, 1))")
         if not 0.0 <= self.reduction < 1.0:
             raise GeometryError(f"reduction is {self.reduction} (must be in [0, 1))")
         for name in ("contour_step_mm", "voxel_mm"):
             if not getattr(self, name) > 0:
                 raise GeometryError(f"lung option {name} is {getattr(self, name)} (must be positive)")
-        for name in ("heart_depth_fraction", "posterior_down_fraction"):
+        for name in ("heart_depth_fraction", "posterior_down_fraction", "anterior_medial_fraction"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise GeometryError(f"lung option {name} is {getattr(self, name)} (must be in [0, 1])")
-        if self.posterior_medial_mm < 0 or (self.bottom_margin_mm is not None and self.bottom_margin_mm < 0):
-            raise GeometryError("lung options posterior_medial_mm and bottom_margin_mm must not be negative")
+        if self.posterior_medial_mm < 0 or self.anterior_medial_mm < 0 or (
+                self.bottom_margin_mm is not None and self.bottom_margin_mm < 0):
+            raise GeometryError("lung options posterior_medial_mm, anterior_medial_mm and bottom_margin_mm must not "
+                                "be negative")
         for name in ("heart_sides", "posterior_medial_sides"):
             unknown = set(getattr(self, name)) - set(SIDES)
             if unknown:
@@ -139,6 +166,15 @@ class LungModels:
     def merged(self) -> vtkPolyData:
         """Both lungs in one mesh with the cell array ``lung`` = 1 (left) / 2 (right)."""
         return merge_lungs(self.meshes)
+
+    @property
+    def unrefined(self) -> dict[str, vtkPolyData]:
+        """The meshes the refinement started from (the last construction stage: the support,
+        the lateral carve or the intersection): what the reduction slider refines again."""
+        for stage in ("support", "lateral", "intersection"):
+            if stage in self.stages:
+                return self.stages[stage]
+        return {}
 
 
 # --- mesh helpers ------------------------------------------------------------------------
@@ -791,6 +827,40 @@ def reconstruct_lungs(lung_mask_pa: np.ndarray, interior_points: np.ndarray, fra
     return LungModels(refined, stages, volumes, timings, warnings)
 
 
+def depth_fraction(cage: np.ndarray) -> np.ndarray:
+    """Float grid volume: each voxel's depth along its (S, R) line through the cage, 0 at the front to 1 at the
+    back (k grows to the back); outside the cage's lines the values are meaningless."""
+    front = np.argmax(cage, axis=2).astype(np.float32)
+    back = (cage.shape[2] - 1 - np.argmax(cage[:, :, ::-1], axis=2)).astype(np.float32)
+    k = np.arange(cage.shape[2], dtype=np.float32)[None, None, :]
+    return (k - front[:, :, None] + 0.5) / (back - front + 1.0)[:, :, None]
+
+
+def medial_distance_mm(region_grid: np.ndarray, side: str, voxel_mm: float) -> np.ndarray:
+    """Per grid (i, j): how far (mm) medial of the region's medial edge in its row ``i`` the column ``j`` is;
+    0 inside the region, inf lateral of its medial edge or in rows without the region. The left lung lies at
+    larger ``j`` (its medial side is smaller ``j``), the right lung the other way."""
+    n_j = region_grid.shape[1]
+    j = np.arange(n_j)[None, :]
+    if side == "left":
+        distance = (np.argmax(region_grid, axis=1)[:, None] - j) * voxel_mm
+    else:
+        distance = (j - (n_j - 1 - np.argmax(region_grid[:, ::-1], axis=1))[:, None]) * voxel_mm
+    distance = np.where(region_grid, 0.0, distance).astype(np.float32)
+    distance[(distance < 0) | ~region_grid.any(axis=1)[:, None]] = np.inf
+    return distance
+
+
+def anterior_medial_wedge(region: np.ndarray, side: str, frame: ImageFrame, grid: WorkGrid, cage: np.ndarray,
+                          reach_mm: float, fraction: float) -> np.ndarray:
+    """Bool grid volume: the PA region (px) widened medially by ``reach_mm`` at the front of the cage, the
+    widening shrinking linearly to 0 at ``fraction`` of the depth (a wedge in each axial slice)."""
+    pa = image_on_grid(region.astype(np.float32), frame, grid, "pa") >= 0.5
+    distance = medial_distance_mm(pa, side, grid.voxel_mm)
+    allowed = reach_mm * np.clip(1.0 - depth_fraction(cage) / fraction, 0.0, 1.0)
+    return cage & (allowed > 0) & (distance[:, :, None] <= allowed)
+
+
 def _posterior_medial_band(region: np.ndarray, side: str, frame: ImageFrame, grid: WorkGrid, options: LungOptions,
                            cage: np.ndarray, lateral_field: np.ndarray | None) -> np.ndarray:
     """Bool grid volume: the PA region widened medially by ``posterior_medial_mm`` over the back half of
@@ -816,7 +886,9 @@ def lung_support_meshes(fields: dict[str, np.ndarray], hull: vtkPolyData, frame:
     (``support_fields``) and, when given, the extruded lateral lung field. Anatomical priors (``LungOptions``):
     below the field only the back ``posterior_down_fraction`` of the depth, to ``bottom_margin_mm`` below
     the lung's own field (the posterior recess); the heart's notch carved over the front
-    ``heart_depth_fraction``; the paravertebral band ``posterior_medial_mm`` behind the mediastinum.
+    ``heart_depth_fraction``; the paravertebral band ``posterior_medial_mm`` behind the mediastinum; the
+    anterior wedge ``anterior_medial_mm``; with ``pa_rays_below_dome`` the drawn field's rays bounded by the
+    lateral field in front, behind and above only.
     With ``posterior_down_fraction`` 0 and a lateral field every column continues to the image bottom."""
     grid = work_grid(frame, options.voxel_mm)
     cage = hull_mask(hull, grid)
@@ -834,19 +906,35 @@ def lung_support_meshes(fields: dict[str, np.ndarray], hull: vtkPolyData, frame:
     front = None
     if options.convex_fields and options.heart_depth_fraction > 0:
         front = anterior_part(cage, options.heart_depth_fraction)
+    lateral_down = None
+    if lateral_lung_mask is not None and options.pa_rays_below_dome:
+        lateral_down = image_on_grid(continue_down(_largest_filled(lateral_lung_mask)).astype(np.float32), frame,
+                                     grid, "lat") >= 0.5
     out = {}
     for side in SIDES:
         support = supports[side]
+        if lateral_down is not None:
+            drawn = image_on_grid(fields[side].astype(np.float32), frame, grid, "pa") >= 0.5
+            support |= drawn[:, :, None] & lateral_down[:, None, :]
         if front is not None and side in options.heart_sides:
             hull_region = convex_hull_image(fields[side])
             notch = hull_region & ~medial_as_drawn(fields[side], hull_region, side)
             support &= ~(_extrude_pa(notch, frame, grid) & front)
+        if options.anterior_medial_mm > 0 and lateral_lung_mask is not None:  # without it: measured +4 % volume
+            wedge = anterior_medial_wedge(fields[side], side, frame, grid, cage, options.anterior_medial_mm,
+                                          options.anterior_medial_fraction)
+            if lateral_lung_mask is not None:
+                wedge &= (image_on_grid(lateral_lung_mask.astype(np.float32), frame, grid, "lat") >= 0.5)[:, None, :]
+            support |= wedge
         if options.posterior_medial_mm > 0 and side in options.posterior_medial_sides:
             support |= _posterior_medial_band(regions[side], side, frame, grid, options, cage, lateral_lung_mask)
         lung = _largest_filled(support & cage)
         if not lung.any():
             raise GeometryError(f"no {side} lung inside the rib cage and the lung field: do they overlap?")
-        out[side] = mask_to_mesh(lung, grid, options.smoothing_mm)
+        level = options.surface_level
+        if level is None:
+            level = LEVEL_WITH_LATERAL if lateral_lung_mask is not None else 0.5
+        out[side] = mask_to_mesh(lung, grid, options.smoothing_mm, level)
     return out
 
 
