@@ -16,9 +16,10 @@ clipped volume is compared with the CT reference clipped by the same mask.
 
 Lung masks that clip the volume (the table says which):
 
-- ``l3d-pln`` / ``l3d-tom``: ``lungs3d.reconstruct_lungs`` (method plain / tomography) from the true PA and
-  lateral lung fields and the simulated images, with the *true* rib voxels (every 7th) as the rib-cage
-  interior points (a stand-in for rib_cage.py) -- each only when it runs;
+- ``final``: the pipeline's lungs (its rib cage and lung stage, defaults) from the true 2D inputs (PA and
+  lateral lung fields, rib masks, lateral points), as ``validate`` runs them: the issue's figure;
+- ``l3d-pln``: the paper's plain construction (``lungs3d.reconstruct_lungs``, method plain) from the true
+  PA and lateral lung fields, with the *true* rib voxels (every 7th) as the rib-cage interior points;
 - ``hull``: stand-in, the paper's plain construction done here as voxels: the true PA lung field
   (``truth_masks['lung_mask_pa']``) extruded along A, intersected with the true lateral lung field
   (``truth_masks['lung_mask_lateral']``) extruded along R; turned into a mesh (marching cubes) and
@@ -30,7 +31,7 @@ Lung masks that clip the volume (the table says which):
 "Non-zero" voxels of a clipped volume are those with a value != 0 (exactly); ``pos in`` counts
 only voxels > 0 (FBP has negative values inside the mask, which a viewer's transfer function hides).
 
-Time and peak memory of reconstruction + clipping (``lung_mask_volume`` of the l3d-pln lung
+Time and peak memory of reconstruction + clipping (``lung_mask_volume`` of the final lung
 meshes, else of the hull mesh, and ``clip_volume``) are measured in a fresh subprocess
 (peak resident memory ``VmHWM``; the imports and loaded inputs alone are reported as the
 baseline) for the 512 px pair (0.7 mm spacing, 514 px wide) and a 2048 px class pair made by
@@ -149,27 +150,47 @@ def plain_hull_mask(sim, shape, voxel_mm: float, pa_field: str = "lung_mask_pa")
     return pa[:, :, 0][:, :, None] & lateral[:, :, 0][:, None, :]
 
 
+def pipeline_lungs(sim) -> list:
+    """The pipeline's own lungs (``pipeline.reconstruct`` with its default rib cage and lung stage, no
+    volume) from the true 2D inputs: PA and lateral lung fields, rib masks and lateral points, as
+    ``validate`` runs them."""
+    from XrayRibLungReconLib.pipeline import ReconstructionInputs, ReconstructionOptions, reconstruct
+    from XrayRibLungReconLib.simulation import write_simulation
+
+    with tempfile.TemporaryDirectory() as work:
+        write_simulation(sim, work)
+        truth = os.path.join(work, "truth")
+        inputs = ReconstructionInputs(lung_mask_pa=os.path.join(truth, "lung_mask_pa.png"),
+                                      lung_mask_lateral=os.path.join(truth, "lung_mask_lateral.png"),
+                                      rib_masks=os.path.join(truth, "ribs"),
+                                      lateral_points=os.path.join(truth, "lateral_points.mrk.json"))
+        result = reconstruct(sim.pa, sim.lateral, inputs, ReconstructionOptions(volume=False))
+    return list(result.lungs.meshes.values())
+
+
 def lungs3d_meshes(sim) -> tuple[dict, dict]:
-    """Lungs from ``lungs3d.reconstruct_lungs`` (plain and tomography) on the true PA and lateral lung
-    fields, with the *true* rib voxels as the rib-cage interior points (rib_cage.py stand-in):
+    """Lung masks from the lung stage: ``final``, the pipeline's lungs from the true 2D inputs
+    (``pipeline_lungs``), and ``l3d-pln``, the paper's plain construction on the true PA and lateral
+    lung fields with the *true* rib voxels as the rib-cage interior points:
     ({mask name: meshes}, {mask name: why it did not run})."""
+    from XrayRibLungReconLib import lungs3d
+    from XrayRibLungReconLib.geometry import volume_index_to_ras
+
     meshes, failures = {}, {}
     try:
-        from XrayRibLungReconLib import lungs3d
-        from XrayRibLungReconLib.geometry import volume_index_to_ras
-    except Exception as exc:  # noqa: BLE001 - the module is in progress
-        return meshes, {"l3d": f"{type(exc).__name__}: {exc}"}
+        meshes["final"] = pipeline_lungs(sim)
+    except Exception as exc:  # noqa: BLE001 - reported in the table, the other masks still run
+        failures["final"] = f"{type(exc).__name__}: {exc}"
     ribs = np.argwhere(sim.ribs_3d > 0)[::7]
     points = volume_index_to_ras(ribs.astype(float), sim.meta["labels_3d"]["voxel_mm"])
-    for name, method in (("l3d-pln", "plain"), ("l3d-tom", "tomography")):
-        try:
-            models = lungs3d.reconstruct_lungs(sim.truth_masks["lung_mask_pa"], points, sim.frame,
-                                               pa_image=sim.pa.pixels, lateral_image=sim.lateral.pixels,
-                                               options=lungs3d.LungOptions(method=method),
-                                               lateral_lung_mask=sim.truth_masks["lung_mask_lateral"])
-            meshes[name] = list(models.meshes.values())
-        except Exception as exc:  # noqa: BLE001 - report any failure of the in-progress module
-            failures[name] = f"{type(exc).__name__}: {exc}"
+    try:
+        models = lungs3d.reconstruct_lungs(sim.truth_masks["lung_mask_pa"], points, sim.frame,
+                                           pa_image=sim.pa.pixels, lateral_image=sim.lateral.pixels,
+                                           options=lungs3d.LungOptions(method="plain"),
+                                           lateral_lung_mask=sim.truth_masks["lung_mask_lateral"])
+        meshes["l3d-pln"] = list(models.meshes.values())
+    except Exception as exc:  # noqa: BLE001
+        failures["l3d-pln"] = f"{type(exc).__name__}: {exc}"
     return meshes, failures
 
 
@@ -299,7 +320,7 @@ def score_case(ct, spacing, rotation, noise, methods, rows_out):
             print(f"{head} | {name:>8} {100 * scores['nonzero_in']:8.1f} {100 * scores['pos_in']:8.1f} "
                   f"{100 * scores['covered']:8.1f} {scores['psnr']:6.2f} {scores['ncc']:6.3f}")
             head = " " * len(head)
-    return sim, meshes.get("l3d-pln", hull_mesh)
+    return sim, meshes.get("final", hull_mesh)
 
 
 def main() -> None:
@@ -339,7 +360,7 @@ def main() -> None:
         return
     print(f"\ntime and peak memory of reconstruction + clipping at {VOXEL_MM:g} mm (fresh subprocess, "
           f"OMP_NUM_THREADS=1; default method {DEFAULT_METHOD}; "
-          "mask from the l3d-pln lung meshes, else the 'hull' mesh):")
+          "mask from the final lung meshes, else the 'hull' mesh):")
     with tempfile.TemporaryDirectory() as work:
         mesh_path = os.path.join(work, "lungs.vtp")
         write_mesh(merged(mesh_512), mesh_path)
