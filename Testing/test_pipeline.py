@@ -60,6 +60,19 @@ def test_masks_and_csv_points_on_the_original_image_map_to_the_frame(tmp_path):
     assert row == pytest.approx(19.5) and col == pytest.approx(9.5)
 
 
+def test_a_fine_pair_is_worked_on_at_the_finest_spacing_unless_a_common_spacing_is_given():
+    from XrayRibLungReconLib.pipeline import ReconstructionOptions, place_pair
+
+    pa, lateral = _radiograph((400, 300), 0.2), _radiograph((400, 300), 0.2, LATERAL)
+    options = ReconstructionOptions(align_views=False)
+    pa_frame, _, frame, _, _ = place_pair(pa, lateral, options)
+    assert frame.spacing_mm == pytest.approx(0.5) and pa_frame.shape == (160, 120)
+    for given in ({"common_spacing_mm": 0.2}, {"finest_spacing_mm": None}):
+        assert place_pair(pa, lateral, ReconstructionOptions(align_views=False, **given))[2].spacing_mm == 0.2
+    coarse = place_pair(_radiograph((100, 80), 0.8), _radiograph((100, 80), 0.8, LATERAL), options)[2]
+    assert coarse.spacing_mm == pytest.approx(0.8)  # coarser pairs are never upsampled
+
+
 def test_points_outside_the_image_are_refused_with_their_label(tmp_path):
     original = _radiograph((100, 80), 0.5, LATERAL)
     frame = ImageFrame(1.0, (50, 40), (50, 40))

@@ -5,7 +5,9 @@
 A simulated pair of the reference CT at 0.7 mm (about 512 px wide) and the same pair
 resampled to 0.175 mm (about 2048 px), each reconstructed in a fresh process by the
 command line with the careful user's rib seeds and lateral points. Prints the time of
-every stage (``summary.json``), the wall time of the command and its peak memory.
+every stage (``summary.json``), the wall time of the command and its peak memory. The
+2048 px pair is worked on at ``ReconstructionOptions.finest_spacing_mm`` (0.5 mm; the PA px column
+shows the frame), as any pair finer than that is.
 """
 
 import json

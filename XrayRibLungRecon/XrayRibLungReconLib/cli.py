@@ -420,7 +420,8 @@ def _add_pair_options(parser, required=True):
     parser.add_argument("--spacing", type=float, help="pixel spacing (mm) of both images, overrides the files")
     parser.add_argument("--pa-spacing", type=float, help="pixel spacing (mm) of the PA image")
     parser.add_argument("--lateral-spacing", type=float, help="pixel spacing (mm) of the lateral image")
-    parser.add_argument("--common-spacing", type=float, help="spacing (mm) both views are resampled to")
+    parser.add_argument("--common-spacing", type=float, help="spacing (mm) both views are resampled to "
+                        "(default: the coarser image's spacing, but not finer than 0.5 mm)")
     parser.add_argument("--lateral-offset", type=float, default=None,
                         help="height (mm) of the lateral image's top above the PA image's top (default: 0, or for "
                              "reconstruct estimated from the images with the scale between the views)")

@@ -42,6 +42,9 @@ class ReconstructionOptions:
     """Choices of the pipeline; None means the stage's own default."""
 
     common_spacing_mm: float | None = None
+    # without a common spacing, finer pairs are resampled to this (mm): every stage works in mm and was
+    # validated at 0.35-1.4 mm, and a 2048 px pair then runs as fast as a 700 px one; None: full resolution
+    finest_spacing_mm: float | None = 0.5
     lateral_offset_mm: float | None = None  # None: estimated from the images (with the scale) when reliable
     align_views: bool = True  # estimate the lateral offset and scale (view_alignment.py) unless given
     reduction: float | None = None  # lung refinement polygon reduction fraction
@@ -85,13 +88,16 @@ class Reconstruction:
 # --- inputs on the frame grid -------------------------------------------------------------
 
 def place_pair(pa: Radiograph, lateral: Radiograph, options: ReconstructionOptions):
-    """Both views resampled to the common spacing: ``(pa, lateral, frame, lateral_used, alignment)``.
+    """Both views resampled to the common spacing (not finer than ``options.finest_spacing_mm``):
+    ``(pa, lateral, frame, lateral_used, alignment)``.
 
     Without a given lateral offset the offset and scale between the exposures are estimated
     from the images; a trusted estimate corrects the lateral spacing (``lateral_used``) and
     sets the frame's offset, an untrusted one is reported and not applied.
     """
     spacing = common_spacing(pa.spacing_mm, lateral.spacing_mm, options.common_spacing_mm)
+    if options.common_spacing_mm is None and options.finest_spacing_mm is not None:
+        spacing = max(spacing, options.finest_spacing_mm)
     pa_frame, lateral_frame = pa.resampled(spacing), lateral.resampled(spacing)
     offset, alignment = options.lateral_offset_mm, None
     if offset is None and options.align_views:
