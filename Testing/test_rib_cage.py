@@ -18,6 +18,7 @@ from XrayRibLungReconLib.rib_cage import (
     analyse_rib_mask,
     estimate_rotation,
     make_template,
+    posterior_to_spine,
     reconstruct_rib_cage,
     rib_label,
     tube_mesh,
@@ -227,7 +228,9 @@ def test_bad_inputs_name_the_problem(case):
         reconstruct_rib_cage(masks, measurements, borders, ImageFrame(1.0, FRAME.pa_shape, FRAME.lateral_shape))
     for bad in (dict(vertices_per_ring=7), dict(steps=6), dict(sections="square"), dict(depth="x"),
                 dict(rings_per_rbar=float("nan")), dict(depth_reference="y"), dict(rotation="sideways"),
-                dict(rotation=45.0), dict(rotation=float("nan")), dict(lateral_arc="zigzag")):
+                dict(rotation=45.0), dict(rotation=float("nan")), dict(lateral_arc="zigzag"),
+                dict(spine_ends="yes"), dict(spine_offset_mm=-1.0), dict(spine_offset_mm=float("nan")),
+                dict(spine_offset_mm=100.0)):
         with pytest.raises(GeometryError):
             RibCageOptions(**bad)
 
@@ -298,3 +301,38 @@ def test_rotated_chest_each_side_gets_its_own_depth(rotated_case):
     # the side turned forward (left) stops in front of the rear border point, the other side reaches it
     assert result.templates["rib_left_5"].info["rotation_rear_shift_mm"] > 1.0
     assert result.templates["rib_right_5"].info["rotation_rear_shift_mm"] == pytest.approx(0.0)
+
+
+def test_posterior_to_spine_puts_the_head_in_front_of_the_angle(case):
+    masks, _, measurements, _ = case
+    name = "rib_left_5"
+    template = make_template(name, measurements.ribs[name], measurements.rbar_px, FRAME)
+    moved = posterior_to_spine(template, head_offset_mm=9.0, angle_mm=20.0)
+    angle = np.arcsin(20.0 / template.rib_radius_mm)
+    before, after = template.t < angle, template.t >= angle
+    assert before.sum() >= 1 and after.sum() >= 2
+    assert np.allclose(moved.centres[:, [0, 2]], template.centres[:, [0, 2]])  # PA column and height kept
+    assert np.allclose(moved.centres[after], template.centres[after])  # the torus beyond the angle is kept
+    rear_at_angle = np.interp(angle, template.t, template.vertices()[:, :, 1].min(axis=1))
+    assert moved.centres[0, 1] - rear_at_angle == pytest.approx(9.0, abs=1e-6)
+    assert np.all(np.diff(moved.centres[: before.sum() + 1, 1]) <= 1e-9)  # from the head back to the angle
+    with pytest.raises(GeometryError):
+        RibCageOptions(spine_ends=True, spine_offset_mm=-5.0)
+
+
+def test_spine_ends_option_moves_the_head_forward_and_the_angle_onto_the_border(case):
+    masks, surfaces, measurements, borders = case
+    plain = reconstruct_rib_cage(masks, measurements, borders, FRAME, RibCageOptions(rotation="none"))
+    spine = reconstruct_rib_cage(masks, measurements, borders, FRAME,
+                                 RibCageOptions(rotation="none", spine_ends=True, spine_offset_mm=12.0))
+    assert not spine.skipped
+    for name in ("rib_left_3", "rib_right_6"):
+        number = int(name.split("_")[-1])
+        rear_a = FRAME.lateral_pixel_to_ras(*borders["rear"].points_px[f"P{number}"])[1]
+        before, after = plain.templates[name], spine.templates[name]
+        assert after.vertices()[:, :, 1].min() == pytest.approx(rear_a, abs=0.5)  # still on the rear border
+        assert after.info["spine_head_offset_mm"] == pytest.approx(12.0, abs=0.5)
+        assert after.centres[0, 1] - rear_a > before.centres[0, 1] - rear_a + 4.0  # the head came forward
+        assert after.centres[0, 0] == pytest.approx(before.centres[0, 0])  # at the same PA column
+    mean = np.mean([_mean_distance(spine.meshes[n], surfaces[n]) for n in surfaces])
+    assert mean < 4.0, mean  # the synthetic ribs are rear-most at their heads, so this costs a little only

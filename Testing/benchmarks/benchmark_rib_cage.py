@@ -48,7 +48,9 @@ ITEMS = {  # beyond-the-paper item: (option, its value beyond the paper, the pap
     "lateral_slope": ("depth", "lateral_slope", "scale"),
     "rotation": ("rotation", "from_pa", "none"),
     "lateral_arc": ("lateral_arc", "arc_length", "column"),
+    "spine_ends": ("spine_ends", True, False),
 }
+SPINE_OFFSETS_MM = (5.0, 15.0)  # spine_ends also tried with these rib-head offsets (the option's default is 10 mm)
 PLAIN = {option: paper for option, _, paper in ITEMS.values()}
 
 
@@ -63,6 +65,9 @@ def variants() -> dict:
         state = "off" if getattr(defaults, option) == beyond else "on"
         flipped = paper if state == "off" else beyond
         out[f"default, {key} {state}"] = RibCageOptions(**{**defaults.__dict__, option: flipped})
+    for offset in SPINE_OFFSETS_MM:
+        out[f"default, spine_ends {offset:g} mm"] = RibCageOptions(**{**defaults.__dict__, "spine_ends": True,
+                                                                     "spine_offset_mm": offset})
     return out
 
 

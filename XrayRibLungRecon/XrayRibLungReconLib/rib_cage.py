@@ -41,7 +41,10 @@ from the rib's slope in the lateral view; the patient's rotation about the verti
 (``estimate_rotation``: the sternum's and the spine's sideways shift on the PA image), so
 that on a rotated chest each side's rib ends get their own depth (a border point ``P<n>`` /
 ``A<n>`` is the extreme of both sides' rib n); rings on the rib's near-vertical lateral
-arc spread along its PA centreline, each as tall as the rib is wide there (``ring_edges``).
+arc spread along its PA centreline, each as tall as the rib is wide there (``ring_edges``); ribs meeting
+the spine (``spine_ends``, off by default: it did not help on the reference CT): the rib's head, its
+posterior end at the vertebral body, ``spine_offset_mm`` in front of the rib's rear-most point, its angle
+(``SPINE_ANGLE_MM`` lateral of the head), which lies on the rear border (the half torus is rear-most at its head).
 """
 
 from __future__ import annotations
@@ -65,6 +68,8 @@ END_TAPER_RAD = np.pi / 8  # shortest span of t over which a rotated rib's anter
 MIN_CHEST_DEPTH_MM = 40.0  # a rib's border points closer than this in A are not a usable depth
 MAX_ROTATION_DEG = 20.0  # beyond this a chest radiograph pair is not a PA/lateral pair (estimates are clamped)
 DEPTH_SCALE_RANGE = (0.4, 2.5)  # anatomically plausible A scale of a template (warn and clamp outside)
+SPINE_ANGLE_MM = 20.0  # the rib angle lies about this far lateral of the rib head (PA, mm)
+MAX_SPINE_OFFSET_MM = 40.0  # a rib head further than this in front of the rib's rear-most point is not anatomical
 
 
 @dataclass
@@ -90,6 +95,10 @@ class RibCageOptions:
     ``lateral_arc``: where a ring on the rib's near-vertical lateral arc meets the PA mask: ``"column"``
     (the centreline's crossing of the ring's column nearest the previous ring) or ``"arc_length"``
     (beyond: spread evenly along the centreline across the lateral arc, see ``ring_edges``).
+    ``spine_ends`` (beyond, off by default): the rib's posterior end meets the spine: its centre is placed
+    ``spine_offset_mm`` (mm, the rib head's centre in front of the rib's rear-most surface point, where it
+    articulates with the vertebral body) in front of the rib's angle, which step 5 puts on the rear border
+    (``posterior_to_spine``).
     The defaults are the better choice of each pair in ``Testing/benchmarks/benchmark_rib_cage.py``
     (simulated radiographs of the one reference CT, true rib masks and border points).
     """
@@ -103,6 +112,8 @@ class RibCageOptions:
     floating: str = "neighbour_arc"
     rotation: str | float = "from_pa"
     lateral_arc: str = "arc_length"
+    spine_ends: bool = False
+    spine_offset_mm: float = 10.0
 
     def __post_init__(self):
         if self.vertices_per_ring < 4 or self.vertices_per_ring % 2:
@@ -121,6 +132,12 @@ class RibCageOptions:
             raise GeometryError(f"depth_reference {self.depth_reference!r}: use 'border_at_height' or 'rib_points'")
         if self.lateral_arc not in ("column", "arc_length"):
             raise GeometryError(f"lateral_arc {self.lateral_arc!r}: use 'column' or 'arc_length'")
+        if not isinstance(self.spine_ends, bool):
+            raise GeometryError(f"spine_ends {self.spine_ends!r}: use True or False")
+        if not (isinstance(self.spine_offset_mm, (int, float)) and math.isfinite(self.spine_offset_mm)
+                and 0.0 <= self.spine_offset_mm <= MAX_SPINE_OFFSET_MM):
+            raise GeometryError(f"spine_offset_mm {self.spine_offset_mm!r}: the rib head lies 0 to "
+                                f"{MAX_SPINE_OFFSET_MM:g} mm in front of the rib's rear-most point")
         if isinstance(self.rotation, str):
             if self.rotation not in ("none", "from_pa"):
                 raise GeometryError(f"rotation {self.rotation!r}: use 'none', 'from_pa' or an angle in degrees")
@@ -632,8 +649,20 @@ def fit_depth_to_borders(template: RibTemplate, borders: dict, frame: ImageFrame
     ``rotation`` (beyond, a ``PatientRotation``): a border point is the extreme of both sides' rib of its
     number, so on a rotated chest the side whose end the rotation turns away from the border stops short
     of it. The end is moved back from the border by ``rotation_end_shifts`` (``partner``: the other side's
-    PA-aligned template of the same number), tapering to no move at the lateral-most ring."""
+    PA-aligned template of the same number), tapering to no move at the lateral-most ring.
+
+    ``spine_ends`` (beyond): the fit is made twice, the second time on the template whose posterior end was
+    reshaped by ``posterior_to_spine`` (with the first fit's A scale), so the rib's angle lies on the rear
+    border and its head ``spine_offset_mm`` in front of it."""
     options = options or RibCageOptions()
+    if options.spine_ends:
+        plain = replace(options, spine_ends=False)
+        first = fit_depth_to_borders(template, borders, frame, rbar_px, plain, scale=scale)
+        moved = posterior_to_spine(template, options.spine_offset_mm / first.info["depth_scale"])
+        out = fit_depth_to_borders(moved, borders, frame, rbar_px, plain, scale=scale, rotation=rotation,
+                                   partner=partner)
+        out.info["spine_head_offset_mm"] = float(moved.info.get("spine_head_offset_mm", 0.0) * out.info["depth_scale"])
+        return out
     targets = depth_targets(template, borders, frame, rbar_px, options)
     if not math.isfinite(targets["rear_border_a"]):
         raise GeometryError("the rear border is not defined at this rib's height")
@@ -681,6 +710,30 @@ def rotation_end_shifts(template: RibTemplate, partner: RibTemplate | None,
                          float(rotation.depth_offset_mm(vertices[np.argmax(vertices[:, 1]), 0]))))
     own_rear, own_front = ends[0]
     return own_rear - min(e[0] for e in ends), own_front - max(e[1] for e in ends)
+
+
+def posterior_to_spine(template: RibTemplate, head_offset_mm: float, angle_mm: float = SPINE_ANGLE_MM) -> RibTemplate:
+    """The rib's posterior part from its head to its angle (before step 5, template A mm).
+
+    A half torus is rear-most at its posterior end; a rib is rear-most at its angle (``angle_mm`` lateral of
+    the head, ``t = asin(angle_mm / R)``), and runs from there medially and forward to its head at the
+    vertebral body. The rings with ``t < angle`` keep their R and S; their centres' A becomes
+    the angle ring's A plus ``d ((angle - t) / angle)^2`` (flat at the angle), with ``d`` chosen so the end
+    ring's centre lies ``head_offset_mm`` in front of the angle's rear-most vertex (at least where it was)."""
+    t, a = template.t, template.centres[:, 1]
+    angle_rad = math.asin(min(1.0, angle_mm / max(template.rib_radius_mm, 1e-9)))
+    if t.max() <= angle_rad:
+        return template.copy()
+    vertices = template.vertices()
+    rear_at_angle = float(np.interp(angle_rad, t, vertices[:, :, 1].min(axis=1)))
+    a_angle = float(np.interp(angle_rad, t, a))
+    rise = max(0.0, rear_at_angle + head_offset_mm - a_angle)
+    before = t < angle_rad
+    centres = template.centres.copy()
+    centres[before, 1] = a_angle + rise * ((angle_rad - t[before]) / angle_rad) ** 2
+    out = template.copy(centres=centres)
+    out.info["spine_head_offset_mm"] = float(centres[0, 1] - rear_at_angle)
+    return out
 
 
 def _shift_ends(template: RibTemplate, rear_mm: float, front_mm: float) -> RibTemplate:
