@@ -326,3 +326,62 @@ def test_lateral_borders_widen_the_extrusion_depth():
                                        options=lungs3d.LungOptions(method="plain", depth_margin_mm=0.0))
     bounds = models.stages["extrusion"]["left"].GetBounds()
     assert bounds[2] == pytest.approx(-197.0) and bounds[3] == pytest.approx(-5.0)
+
+
+# --- the patient's rotation (LungOptions.rotation) -------------------------------------------
+
+def _rotation_lateral():
+    lateral = np.zeros(FRAME.lateral_shape, bool)
+    lateral[20:80, 20:60] = True  # A -120..-40 mm; rows 35..65 also hold both PA fields
+    return lateral
+
+
+def test_lateral_fields_per_lung_cut_the_front_lung_from_behind_and_the_back_lung_in_front():
+    # +10 deg turns the left side forward; the fields' centres are 100 mm apart (columns 85 and 35, 2 mm px):
+    # the left lung lies 100 sin(10 deg) = 17.4 mm (9 px) in front of the right
+    fields = lungs3d.split_lung_mask(two_lung_mask(), FRAME)
+    parts = lungs3d.lateral_fields_per_lung(_rotation_lateral(), fields, FRAME, 10.0)
+    left, right = parts["left"], parts["right"]
+    assert left[50, 20:51].all() and not left[50, 51:].any()  # shares the front, stops 9 px short of the back
+    assert right[50, 29:60].all() and not right[50, :29].any()  # shares the back, stops 9 px behind the front
+    assert left[25, 20:60].all() and right[25, 20:60].all()  # rows above the other lung's field: not cut
+    unturned = lungs3d.lateral_fields_per_lung(_rotation_lateral(), fields, FRAME, 0.0)
+    assert all(np.array_equal(unturned[side], _rotation_lateral()) for side in lungs3d.SIDES)
+
+
+def test_shift_depth_moves_toward_the_front():
+    mask = np.zeros((1, 10), bool)
+    mask[0, 5] = True
+    assert lungs3d.shift_depth(mask, 4.0, 2.0)[0, 3]  # 2 px toward smaller columns (larger A)
+    assert lungs3d.shift_depth(mask, -4.0, 2.0)[0, 7]
+
+
+def test_rotation_option_takes_the_cage_estimate_or_an_angle():
+    from XrayRibLungReconLib.rib_cage import PatientRotation
+
+    def run(rotation_option, rotation=None):
+        return lungs3d.reconstruct_lungs(two_lung_mask(), cage_points(), FRAME, lateral_lung_mask=_rotation_lateral(),
+                                         options=lungs3d.LungOptions(rotation=rotation_option), rotation=rotation)
+
+    turned = PatientRotation(angle_deg=10.0)
+    none = run("none", turned)
+    from_cage = run("from_cage", turned)
+    angle = run(10.0)
+    assert lungs3d.LungOptions().rotation == "none"  # measured worse on the benchmark: off by default
+    assert from_cage.volumes_ml["left"] == pytest.approx(angle.volumes_ml["left"])
+    assert from_cage.volumes_ml["left"] < 0.9 * none.volumes_ml["left"]
+    assert _mask_of(none, "left")[50, 85, 55] and not _mask_of(from_cage, "left")[50, 85, 55]  # the back cut
+    assert _mask_of(from_cage, "right")[50, 35, 55]  # the right lung keeps the back
+    assert run("from_cage", None).volumes_ml["left"] == pytest.approx(none.volumes_ml["left"])  # no estimate: 0
+
+
+@pytest.mark.parametrize("value", ["guess", float("nan"), 90.0, True, None])
+def test_bad_rotation_option_is_named(value):
+    with pytest.raises(GeometryError, match="rotation"):
+        lungs3d.LungOptions(rotation=value)
+
+
+def test_rotation_without_an_angle_is_named():
+    with pytest.raises(GeometryError, match="angle_deg"):
+        lungs3d.reconstruct_lungs(two_lung_mask(), cage_points(), FRAME, rotation=object(),
+                                  options=lungs3d.LungOptions(rotation="from_cage"))

@@ -13,12 +13,14 @@ Inputs per case:
   ``LungOptions`` (heart's notch in front, posterior recess below the field, paravertebral band);
 - ``support/field+lat``: the same with the true lateral lung field (``lung_mask_lateral``);
 - ``plain/field+lat``: the paper's construction cut by the lateral field as well;
+- ``support/f+lat+rot``: the same with ``LungOptions(rotation="from_cage")``: each lung cut to its part of
+  the lateral field by the rib cage's rotation estimate (``RibCage.rotation``, printed per case);
 - ``prev support/f+lat``: the support as it was before the anterior wedge and the dome-free PA rays
   (``anterior_medial_mm=0, pa_rays_below_dome=False, surface_level=0.5``), for the before/after comparison;
 - ``e2e/...``: end to end from the images: lung fields by ``segment_lung_fields``, ribs by
   ``segment_ribs`` from the simulated user's seeds, lateral borders from the simulated clicks;
   ``e2e support/f+autolat`` adds the automatic lateral lung field (``segment_lateral_lung_field``,
-  as the pipeline does by default).
+  as the pipeline does by default), ``e2e support/f+autolat+rot`` the rotation as well.
 
 Rib-cage interior points: the real rib stage (``rib_cage.reconstruct_rib_cage`` from the true
 rib masks, their measurements and the true lateral border points); ``stand-in`` rows use the
@@ -58,6 +60,7 @@ QUICK = [(1.0, 0.0, 0.0)]
 REDUCTIONS = (0.0, 0.5, 0.7, 0.8, 0.9, 0.95)
 PREVIOUS = {"method": "support", "anterior_medial_mm": 0.0, "pa_rays_below_dome": False,
             "surface_level": 0.5}  # the support's defaults before the anterior wedge, dome-free rays and level
+ROTATED = {"method": "support", "rotation": "from_cage"}  # each lung its part of the lateral field (RibCage.rotation)
 DICE_TOLERANCE = 0.001  # the default is the largest reduction within this of the best mean Dice (smoother)
 
 
@@ -129,10 +132,14 @@ def stand_in_points(sim, count: int = 6000) -> np.ndarray:
     return volume_index_to_ras(index.astype(float), sim.meta["labels_3d"]["voxel_mm"])
 
 
-def rib_stage_points(sim, rib_masks) -> np.ndarray:
+def rib_stage(sim, rib_masks):
+    """The rib stage's ``RibCage`` from ``rib_masks`` and the true lateral border points."""
     measurements = measure_ribs(rib_masks, sim.frame.spacing_mm)
-    cage = reconstruct_rib_cage(rib_masks, measurements, lateral_borders(sim.lateral_points), sim.frame)
-    return cage.all_interior_points()
+    return reconstruct_rib_cage(rib_masks, measurements, lateral_borders(sim.lateral_points), sim.frame)
+
+
+def rib_stage_points(sim, rib_masks) -> np.ndarray:
+    return rib_stage(sim, rib_masks).all_interior_points()
 
 
 def end_to_end_inputs(sim):
@@ -216,37 +223,45 @@ def main() -> None:
         sim = simulate(ct, SimulationSettings(spacing_mm=spacing, rotation_deg=rotation, noise=noise))
         masks = sim.truth_masks
         start = time.perf_counter()
-        points = rib_stage_points(sim, sim.rib_masks)
+        cage = rib_stage(sim, sim.rib_masks)
+        points = cage.all_interior_points()
         rib_seconds = time.perf_counter() - start
+        rotations = {"true": cage.rotation}
         lat = masks["lung_mask_lateral"]
         runs = [("plain/silhouette", masks["lung_mask_pa_any"], None, "plain", points),
                 ("plain/field", masks["lung_mask_pa"], None, "plain", points),
                 ("plain/field+lat", masks["lung_mask_pa"], lat, "plain", points),
                 ("support/field", masks["lung_mask_pa"], None, "support", points),
                 ("prev support/f+lat", masks["lung_mask_pa"], lat, PREVIOUS, points),
-                ("support/field+lat", masks["lung_mask_pa"], lat, "support", points)]
+                ("support/field+lat", masks["lung_mask_pa"], lat, "support", points),
+                ("support/f+lat+rot", masks["lung_mask_pa"], lat, ROTATED, points)]
         if not results:  # the dev stand-in, first case only
             runs += [("stand-in plain/field", masks["lung_mask_pa"], None, "plain", stand_in_points(sim)),
                      ("stand-in support/f+lat", masks["lung_mask_pa"], lat, "support", stand_in_points(sim))]
         try:
             e2e_mask, e2e_ribs, e2e_lat = end_to_end_inputs(sim)
-            e2e_points = rib_stage_points(sim, e2e_ribs)
+            e2e_cage = rib_stage(sim, e2e_ribs)
+            e2e_points = e2e_cage.all_interior_points()
+            rotations["e2e"] = e2e_cage.rotation
             runs.append(("e2e support/field", e2e_mask, None, "support", e2e_points))
             if e2e_lat is not None:
                 runs.append(("e2e support/f+autolat", e2e_mask, e2e_lat, "support", e2e_points))
+                runs.append(("e2e support/f+autolat+rot", e2e_mask, e2e_lat, ROTATED, e2e_points))
             else:
                 results.append(f"{case:>16} the automatic lateral lung field gave up")
             runs.append(("e2e plain/field", e2e_mask, None, "plain", e2e_points))
         except Exception as exc:  # report, keep benchmarking
             results.append(f"{case:>16} end to end failed: {type(exc).__name__}: {exc}")
         results.append(f"{case:>16} rib stage (interior points from true rib masks): {len(points)} points, "
-                       f"{rib_seconds:.2f} s")
+                       f"{rib_seconds:.2f} s; rotation estimate "
+                       + ", ".join(f"{k} {r.angle_deg:+.1f} deg" for k, r in rotations.items() if r is not None))
         for inputs, pa_mask, lat_mask, method, pts in runs:
             run_options = lungs3d.LungOptions(**method) if isinstance(method, dict) else lungs3d.LungOptions(method)
             method = run_options.method
             try:
                 models = lungs3d.reconstruct_lungs(pa_mask, pts, sim.frame, options=run_options,
-                                                   lateral_lung_mask=lat_mask)
+                                                   lateral_lung_mask=lat_mask,
+                                                   rotation=rotations["e2e" if inputs.startswith("e2e") else "true"])
             except lungs3d.GeometryError as exc:
                 results.append(f"{case:>16} {inputs:>24} FAILED: {exc}")
                 continue

@@ -44,11 +44,16 @@ thickness from the image darkness. The display gamma is recovered from the image
 alone (both views integrate the same attenuation per slice), but the no-lung level of
 a ray is not: interpolated across the field it misses the body's shape, and lateral
 rays also cross the arms, so the thickness estimates correlated only 0.5-0.6 with the
-truth and the lungs came out at a third of their volume.
+truth and the lungs came out at a third of their volume. The patient's rotation (``LungOptions.rotation``,
+each lung cut to its part of the lateral field, see ``lateral_fields_per_lung``) is kept selectable but off:
+on the reference CT the lung already stays inside its own part of the lateral field (the heart's notch, the
+cage), so the cut removes true lung (mean distance +0.04 to +0.47 mm); moving each lung's lateral field by half
+the depth difference instead was worse too (+0.06 / -0.01 / +0.17 mm).
 """
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 
@@ -85,6 +90,7 @@ SIDES = ("left", "right")
 LUNG_LABELS = {"left": 1, "right": 2}  # as in the truth lungs.nrrd
 ENGINES = ("manifold", "vtk")
 METHODS = ("support", "plain")
+ROTATIONS = ("from_cage", "none")
 LEVEL_WITH_LATERAL = 0.42  # the support's iso-level when the lateral field bounds it (LungOptions.surface_level)
 
 
@@ -127,6 +133,16 @@ class LungOptions:
     pa_rays_below_dome: bool = True  # with a lateral field: the rays of the drawn PA field meet no organ below the
     #   diaphragm, so there the lateral field only bounds the lung in front, behind and above, not from below (the
     #   lateral field's bottom is the higher dome of the two, the lung beside the dome lies below it)
+    rotation: str | float = "none"  # the patient's rotation about the vertical axis, for the lateral field (support
+    #   only): "none", "from_cage" (the rib cage's estimate passed to reconstruct_lungs as ``rotation``) or an angle
+    #   (degrees, + turns the patient's left side forward, as simulation.SimulationSettings.rotation_deg). The lateral
+    #   view superimposes both lungs, so on a rotated chest each lung's depths are only part of the lateral field: each
+    #   lung is cut by the field and the field shifted by the lungs' depth difference (``lateral_fields_per_lung``).
+    #   Not the default: measured worse on all 3 benchmark cases (true inputs, mean distance 4.74/4.91/5.22 mm ->
+    #   5.18/4.95/5.69 with "from_cage"; any fixed angle -2..-6 or +3 on the -5 deg case worse too): the lung stays
+    #   inside its part of the lateral field already (heart notch, cage), the cut only removes true lung. End to end
+    #   (automatic lateral field, too large) it helped a little (6.29/5.50/7.36 -> 6.25/5.46/7.14 mm) though the
+    #   segmented ribs' estimate missed the rotation (-5.0/+0.9/-1.7 deg): a generic trim, not the rotation
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -147,6 +163,14 @@ class LungOptions:
                 self.bottom_margin_mm is not None and self.bottom_margin_mm < 0):
             raise GeometryError("lung options posterior_medial_mm, anterior_medial_mm and bottom_margin_mm must not "
                                 "be negative")
+        if isinstance(self.rotation, str):
+            if self.rotation not in ROTATIONS:
+                raise GeometryError(f"lung option rotation is {self.rotation!r} (must be one of "
+                                    f"{', '.join(ROTATIONS)} or an angle in degrees)")
+        elif isinstance(self.rotation, bool) or not (isinstance(self.rotation, (int, float))
+                                                     and math.isfinite(self.rotation) and abs(self.rotation) <= 45.0):
+            raise GeometryError(f"lung option rotation is {self.rotation!r} (an angle must be a number within +-45 "
+                                "degrees)")
         for name in ("heart_sides", "posterior_medial_sides"):
             unknown = set(getattr(self, name)) - set(SIDES)
             if unknown:
@@ -714,17 +738,69 @@ def _extrude_pa(region: np.ndarray, frame: ImageFrame, grid: WorkGrid) -> np.nda
 
 
 def _field_support(fields: dict[str, np.ndarray], frame: ImageFrame, grid: WorkGrid,
-                   lateral_field: np.ndarray | None) -> dict[str, np.ndarray]:
-    """Per lung: the PA field extruded along A on the grid (and the lateral field extruded along R)."""
+                   lateral_fields: dict[str, np.ndarray] | None) -> dict[str, np.ndarray]:
+    """Per lung: the PA field extruded along A on the grid (and its lateral field extruded along R)."""
     out = {}
-    lat = None
-    if lateral_field is not None:
-        lat = image_on_grid(lateral_field.astype(np.float32), frame, grid, "lat") >= 0.5
     for side in SIDES:
         extruded = _extrude_pa(fields[side], frame, grid)
-        if lat is not None:
-            extruded &= lat[:, None, :]
+        if lateral_fields is not None:
+            extruded &= (image_on_grid(lateral_fields[side].astype(np.float32), frame, grid, "lat") >= 0.5)[:, None, :]
         out[side] = extruded
+    return out
+
+
+def field_centre_r_mm(region: np.ndarray, frame: ImageFrame) -> float:
+    """R (RAS mm) of a PA region's centroid column."""
+    cols = np.nonzero(region)[1]
+    if cols.size == 0:
+        raise MaskError("a lung field is empty: no centre")
+    return float(-(cols.mean() + 0.5) * frame.spacing_mm)
+
+
+def shift_depth(mask: np.ndarray, a_mm: float, spacing_mm: float) -> np.ndarray:
+    """A lateral image (rows x A columns) moved by ``a_mm`` toward the front (A grows as the column falls)."""
+    n = int(round(a_mm / spacing_mm))
+    out = np.zeros_like(mask)
+    if n > 0:
+        out[:, :-n] = mask[:, n:]
+    elif n < 0:
+        out[:, -n:] = mask[:, :n]
+    else:
+        out[:] = mask
+    return out
+
+
+def lateral_fields_per_lung(lateral_mask: np.ndarray, fields: dict[str, np.ndarray], frame: ImageFrame,
+                            angle_deg: float) -> dict[str, np.ndarray]:
+    """Per lung, the lateral image region its depths can take when the patient is turned by ``angle_deg``
+    (+ turns the left side forward) about the vertical axis.
+
+    The lateral field is the union of both lungs' side views. Turning the chest moves a lung at R = r by
+    ``-sin(a) r`` along A, so the lung in front of the other by ``d`` (mm, from the PA fields' centroid columns)
+    shares the field's front edge and stops ``d`` short of its back edge, and vice versa: its region is the
+    field cut by the field moved ``d`` toward the lung's side. Only in the lateral rows at the heights of the
+    other lung's PA field: elsewhere (below the other's dome, above its apex) the field shows this lung alone.
+    Angle 0 gives the field to both lungs."""
+    if angle_deg == 0.0:
+        return {side: lateral_mask for side in SIDES}
+    centre = {side: field_centre_r_mm(fields[side], frame) for side in SIDES}
+    sine = math.sin(math.radians(angle_deg))
+    out = {}
+    for side, other in (("left", "right"), ("right", "left")):
+        ahead_mm = -sine * (centre[side] - centre[other])  # how far this lung lies in front of the other
+        both = lateral_rows_of(fields[other].any(axis=1), frame)
+        cut = lateral_mask & shift_depth(lateral_mask, ahead_mm, frame.spacing_mm)
+        out[side] = np.where(both[:, None], cut, lateral_mask)
+    return out
+
+
+def lateral_rows_of(pa_rows: np.ndarray, frame: ImageFrame) -> np.ndarray:
+    """Bool per lateral image row: the row's height (S) falls in a True PA row (``pa_rows``, per PA row)."""
+    s = frame.lateral_offset_mm - (np.arange(frame.lateral_shape[0]) + 0.5) * frame.spacing_mm
+    pa_row = np.floor(-s / frame.spacing_mm).astype(int)
+    inside = (pa_row >= 0) & (pa_row < len(pa_rows))
+    out = np.zeros(frame.lateral_shape[0], bool)
+    out[inside] = pa_rows[pa_row[inside]]
     return out
 
 
@@ -749,16 +825,17 @@ def _largest_filled(mask: np.ndarray) -> np.ndarray:
 def reconstruct_lungs(lung_mask_pa: np.ndarray, interior_points: np.ndarray, frame: ImageFrame,
                       borders: dict | None = None, pa_image: np.ndarray | None = None,
                       lateral_image: np.ndarray | None = None, options: LungOptions | None = None,
-                      progress=None, lateral_lung_mask: np.ndarray | None = None) -> LungModels:
+                      progress=None, lateral_lung_mask: np.ndarray | None = None, rotation=None) -> LungModels:
     """Both lungs (RAS mm, image frame) from the PA lung fields and the rib cage's interior points.
 
     ``lung_mask_pa``: bool PA image (patient's left lung on the image's right half).
     ``interior_points``: (N,3) RAS mm, the interior clusters of all deformed ribs.
     ``borders``: lateral rib-cage border curves ('rear'/'front') widening the extrusion's depth.
     ``lateral_lung_mask``: bool lateral image of the lateral lung field, when known; it carves the
-    support from the side. ``pa_image``/``lateral_image`` are accepted for the agreed interface but not
-    used: reading lung thickness from the image darkness was measured worse than the support (see the
-    module text).
+    support from the side. ``rotation``: the rib cage's ``rib_cage.PatientRotation`` (``RibCage.rotation``, or
+    None), used by ``LungOptions.rotation = "from_cage"``. ``pa_image``/``lateral_image`` are accepted for the
+    agreed interface but not used: reading lung thickness from the image darkness was measured worse than the
+    support (see the module text).
     """
     del pa_image, lateral_image  # see the docstring
     options = options or LungOptions()
@@ -775,6 +852,7 @@ def reconstruct_lungs(lung_mask_pa: np.ndarray, interior_points: np.ndarray, fra
                             f"{tuple(frame.lateral_shape)}")
         if not lateral_lung_mask.any():
             raise MaskError("lateral lung mask is empty")
+    rotation_deg = lung_rotation_deg(options, rotation)
     engine = options.engine
     if engine == "manifold" and manifold3d is None:
         warnings.append("manifold3d is not installed: the Boolean uses VTK (slower, less robust)")
@@ -807,7 +885,7 @@ def reconstruct_lungs(lung_mask_pa: np.ndarray, interior_points: np.ndarray, fra
     if options.method == "support":
         report(0.4, "lung support: rib cage, PA fields" + (", lateral field" if lateral_lung_mask is not None else ""))
         t = time.perf_counter()
-        raw = lung_support_meshes(fields, hull, frame, options, lateral_lung_mask)
+        raw = lung_support_meshes(fields, hull, frame, options, lateral_lung_mask, rotation_deg)
         stages["support"] = raw
         timings["support"] = time.perf_counter() - t
 
@@ -825,6 +903,19 @@ def reconstruct_lungs(lung_mask_pa: np.ndarray, interior_points: np.ndarray, fra
     timings["total"] = time.perf_counter() - start
     report(1.0, "lungs done")
     return LungModels(refined, stages, volumes, timings, warnings)
+
+
+def lung_rotation_deg(options: LungOptions, rotation=None) -> float:
+    """The rotation (degrees) the support uses: ``options.rotation``'s angle, the cage's estimate
+    (``rotation.angle_deg``) for "from_cage", 0 for "none" or when the cage gave none."""
+    if not isinstance(options.rotation, str):
+        return float(options.rotation)
+    if options.rotation == "none" or rotation is None:
+        return 0.0
+    angle = getattr(rotation, "angle_deg", None)
+    if angle is None or not math.isfinite(float(angle)):
+        raise GeometryError(f"rotation {rotation!r} has no finite angle_deg (a rib_cage.PatientRotation is expected)")
+    return float(angle)
 
 
 def depth_fraction(cage: np.ndarray) -> np.ndarray:
@@ -881,7 +972,8 @@ def _posterior_medial_band(region: np.ndarray, side: str, frame: ImageFrame, gri
 
 
 def lung_support_meshes(fields: dict[str, np.ndarray], hull: vtkPolyData, frame: ImageFrame, options: LungOptions,
-                        lateral_lung_mask: np.ndarray | None = None) -> dict[str, vtkPolyData]:
+                        lateral_lung_mask: np.ndarray | None = None,
+                        rotation_deg: float = 0.0) -> dict[str, vtkPolyData]:
     """Per lung, the closed surface of the voxels inside the rib-cage hull, the extruded PA support field
     (``support_fields``) and, when given, the extruded lateral lung field. Anatomical priors (``LungOptions``):
     below the field only the back ``posterior_down_fraction`` of the depth, to ``bottom_margin_mm`` below
@@ -889,17 +981,22 @@ def lung_support_meshes(fields: dict[str, np.ndarray], hull: vtkPolyData, frame:
     ``heart_depth_fraction``; the paravertebral band ``posterior_medial_mm`` behind the mediastinum; the
     anterior wedge ``anterior_medial_mm``; with ``pa_rays_below_dome`` the drawn field's rays bounded by the
     lateral field in front, behind and above only.
-    With ``posterior_down_fraction`` 0 and a lateral field every column continues to the image bottom."""
+    With ``posterior_down_fraction`` 0 and a lateral field every column continues to the image bottom.
+    ``rotation_deg``: the patient's rotation; each lung takes its part of the lateral field
+    (``lateral_fields_per_lung``)."""
     grid = work_grid(frame, options.voxel_mm)
+    lateral = None
+    if lateral_lung_mask is not None:
+        lateral = lateral_fields_per_lung(lateral_lung_mask, fields, frame, rotation_deg)
     cage = hull_mask(hull, grid)
     margin_px = None if options.bottom_margin_mm is None else options.bottom_margin_mm / frame.spacing_mm
     posterior_down = options.extend_down and options.posterior_down_fraction > 0
     extend = options.extend_down and lateral_lung_mask is not None and not posterior_down
     regions = support_fields(fields, options.convex_fields, extend, margin_px if extend else None)
-    supports = _field_support(regions, frame, grid, lateral_lung_mask)
+    supports = _field_support(regions, frame, grid, lateral)
     if posterior_down:
         lowered = _field_support(support_fields(fields, options.convex_fields, True, margin_px), frame, grid,
-                                 lateral_lung_mask)
+                                 lateral)
         back = cage & ~anterior_part(cage, 1.0 - options.posterior_down_fraction)
         for side in SIDES:
             supports[side] |= lowered[side] & back
@@ -907,15 +1004,16 @@ def lung_support_meshes(fields: dict[str, np.ndarray], hull: vtkPolyData, frame:
     if options.convex_fields and options.heart_depth_fraction > 0:
         front = anterior_part(cage, options.heart_depth_fraction)
     lateral_down = None
-    if lateral_lung_mask is not None and options.pa_rays_below_dome:
-        lateral_down = image_on_grid(continue_down(_largest_filled(lateral_lung_mask)).astype(np.float32), frame,
-                                     grid, "lat") >= 0.5
+    if lateral is not None and options.pa_rays_below_dome:  # cut per lung after continuing down (else undone)
+        lateral_down = lateral_fields_per_lung(continue_down(_largest_filled(lateral_lung_mask)), fields, frame,
+                                               rotation_deg)
     out = {}
     for side in SIDES:
         support = supports[side]
         if lateral_down is not None:
+            down = image_on_grid(lateral_down[side].astype(np.float32), frame, grid, "lat") >= 0.5
             drawn = image_on_grid(fields[side].astype(np.float32), frame, grid, "pa") >= 0.5
-            support |= drawn[:, :, None] & lateral_down[:, None, :]
+            support |= drawn[:, :, None] & down[:, None, :]
         if front is not None and side in options.heart_sides:
             hull_region = convex_hull_image(fields[side])
             notch = hull_region & ~medial_as_drawn(fields[side], hull_region, side)
@@ -923,11 +1021,11 @@ def lung_support_meshes(fields: dict[str, np.ndarray], hull: vtkPolyData, frame:
         if options.anterior_medial_mm > 0 and lateral_lung_mask is not None:  # without it: measured +4 % volume
             wedge = anterior_medial_wedge(fields[side], side, frame, grid, cage, options.anterior_medial_mm,
                                           options.anterior_medial_fraction)
-            if lateral_lung_mask is not None:
-                wedge &= (image_on_grid(lateral_lung_mask.astype(np.float32), frame, grid, "lat") >= 0.5)[:, None, :]
+            wedge &= (image_on_grid(lateral[side].astype(np.float32), frame, grid, "lat") >= 0.5)[:, None, :]
             support |= wedge
         if options.posterior_medial_mm > 0 and side in options.posterior_medial_sides:
-            support |= _posterior_medial_band(regions[side], side, frame, grid, options, cage, lateral_lung_mask)
+            support |= _posterior_medial_band(regions[side], side, frame, grid, options, cage,
+                                              None if lateral is None else lateral[side])
         lung = _largest_filled(support & cage)
         if not lung.any():
             raise GeometryError(f"no {side} lung inside the rib cage and the lung field: do they overlap?")

@@ -274,7 +274,7 @@ def stage_lungs(result: Reconstruction, inputs: ReconstructionInputs, original_l
     result.lungs = reconstruct_lungs(result.lung_mask, result.rib_cage.all_interior_points(), result.frame,
                                      borders=result.borders, pa_image=result.pa.pixels,
                                      lateral_image=result.lateral.pixels, options=options, progress=progress,
-                                     lateral_lung_mask=result.lung_mask_lateral)
+                                     lateral_lung_mask=result.lung_mask_lateral, rotation=result.rib_cage.rotation)
     result.warnings += list(result.lungs.warnings)
 
 
