@@ -125,7 +125,7 @@ def test_plain_method_variants_also_fit(case):
 def test_meshes_are_closed_manifold_and_outward(cage):
     from vtkmodules.vtkFiltersCore import vtkFeatureEdges
 
-    from XrayRibLungReconLib.rib_cage import _mesh_arrays, _signed_volume
+    from XrayRibLungReconLib.scores import signed_volume, triangle_arrays
 
     for name, mesh in cage.meshes.items():
         edges = vtkFeatureEdges()
@@ -136,9 +136,9 @@ def test_meshes_are_closed_manifold_and_outward(cage):
         edges.ManifoldEdgesOff()
         edges.Update()
         assert edges.GetOutput().GetNumberOfCells() == 0, name
-        points, triangles = _mesh_arrays(mesh)
+        points, triangles = triangle_arrays(mesh)
         assert np.all(np.isfinite(points)), name
-        assert _signed_volume(points, triangles) > 0, name
+        assert signed_volume(points, triangles) > 0, name
         directed = {(int(a), int(b)) for tri in triangles for a, b in zip(tri, np.roll(tri, -1))}
         assert len(directed) == 3 * len(triangles), f"{name}: inconsistent orientation"
 
@@ -251,9 +251,9 @@ def test_unusable_rib_is_skipped_not_a_spike(case):
     assert result.diagnostics["rib_right_3"]["unreached_mask_fraction"] > 0.05
     assert any("rib_right_3" in warning for warning in result.warnings)
     for mesh in result.meshes.values():
-        from XrayRibLungReconLib.rib_cage import _mesh_arrays
+        from XrayRibLungReconLib.scores import triangle_arrays
 
-        assert np.all(np.isfinite(_mesh_arrays(mesh)[0]))
+        assert np.all(np.isfinite(triangle_arrays(mesh)[0]))
 
 
 def test_tube_mesh_of_a_straight_tube_is_closed():

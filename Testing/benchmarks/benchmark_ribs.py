@@ -27,7 +27,7 @@ import argparse
 import time
 
 import numpy as np
-from benchmark_lateral_borders import outline_disk_closing  # same folder
+from benchmark_lateral_borders import outline_disk_closing, pa_rib_rows  # same folder
 
 from XrayRibLungReconLib import scores
 from XrayRibLungReconLib.errors import XrayReconError
@@ -107,21 +107,6 @@ def border_distances(points, truth_points, cage, spacing):
         out[side] = (np.nanmean(np.abs(curve - outline)) * spacing, np.nanmean(np.abs(curve - reference)) * spacing,
                      covered.mean())
     return out
-
-
-def pa_rib_rows(masks, spacing):
-    """The PA row of each rib's posterior part, 20 mm lateral of its medial end (mean of both sides)."""
-    rows = {}
-    for name, mask in masks.items():
-        side, number = parse_rib_name(name)
-        cols = np.nonzero(mask.any(axis=0))[0]
-        if cols.size == 0:
-            continue
-        col = (cols.min() + int(20 / spacing)) if side == "left" else (cols.max() - int(20 / spacing))
-        hit = np.nonzero(mask[:, col])[0]
-        if hit.size:
-            rows.setdefault(number, []).append(hit.mean())
-    return {n: float(np.mean(v)) for n, v in rows.items()}
 
 
 def fmt(values, digits=2):

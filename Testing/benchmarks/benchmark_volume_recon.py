@@ -118,24 +118,12 @@ def clipped_scores(clipped: np.ndarray, mask: np.ndarray, lungs: np.ndarray, ref
 def mask_to_mesh(mask: np.ndarray, voxel_mm: float):
     """Closed triangle mesh (frame RAS mm) of a frame mask (marching cubes at 0.5)."""
     from skimage.measure import marching_cubes
-    from vtkmodules.util.numpy_support import numpy_to_vtk
-    from vtkmodules.vtkCommonCore import vtkPoints
-    from vtkmodules.vtkCommonDataModel import vtkCellArray, vtkPolyData
 
     from XrayRibLungReconLib.geometry import volume_index_to_ras
+    from XrayRibLungReconLib.scores import polydata_from_arrays
 
     verts, faces, _, _ = marching_cubes(np.pad(mask.astype(np.float32), 1), level=0.5)
-    ras = volume_index_to_ras(verts - 1.0, voxel_mm)
-    points = vtkPoints()
-    points.SetData(numpy_to_vtk(np.ascontiguousarray(ras), deep=True))
-    cells = vtkCellArray()
-    faces = faces.astype(np.int64)
-    cells.SetData(numpy_to_vtk(np.arange(0, 3 * len(faces) + 1, 3, dtype=np.int64), deep=True),
-                  numpy_to_vtk(faces.ravel(), deep=True))
-    poly = vtkPolyData()
-    poly.SetPoints(points)
-    poly.SetPolys(cells)
-    return poly
+    return polydata_from_arrays(volume_index_to_ras(verts - 1.0, voxel_mm), faces)
 
 
 def plain_hull_mask(sim, shape, voxel_mm: float, pa_field: str = "lung_mask_pa") -> np.ndarray:

@@ -79,7 +79,7 @@ from vtkmodules.vtkFiltersModeling import vtkLoopSubdivisionFilter
 
 from .errors import GeometryError, MaskError
 from .geometry import ImageFrame
-from .scores import voxelize_mesh
+from .scores import outward, polydata_from_arrays, triangle_arrays, triangulate, voxelize_mesh
 
 try:  # optional: fast, guaranteed-manifold Booleans
     import manifold3d
@@ -203,33 +203,9 @@ class LungModels:
 
 # --- mesh helpers ------------------------------------------------------------------------
 
-def polydata_from_arrays(points: np.ndarray, triangles: np.ndarray) -> vtkPolyData:
-    """A triangle ``vtkPolyData`` of (N,3) points (mm) and (M,3) point ids."""
-    poly = vtkPolyData()
-    vtk_points = vtkPoints()
-    vtk_points.SetData(numpy_to_vtk(np.ascontiguousarray(points, dtype=float), deep=True))
-    poly.SetPoints(vtk_points)
-    triangles = np.ascontiguousarray(triangles, dtype=np.int64).reshape(-1, 3)
-    cells = vtkCellArray()
-    offsets = np.arange(0, 3 * len(triangles) + 1, 3, dtype=np.int64)
-    cells.SetData(numpy_to_vtk(offsets, deep=True), numpy_to_vtk(triangles.ravel(), deep=True))
-    poly.SetPolys(cells)
-    return poly
-
-
 def arrays_from_polydata(poly: vtkPolyData) -> tuple[np.ndarray, np.ndarray]:
     """(points (N,3) mm, triangles (M,3)) of a mesh, triangulated first."""
-    tri = vtkTriangleFilter()
-    tri.SetInputData(poly)
-    tri.PassVertsOff()
-    tri.PassLinesOff()
-    tri.Update()
-    out = tri.GetOutput()
-    if out.GetNumberOfPoints() == 0 or out.GetNumberOfPolys() == 0:
-        return np.zeros((0, 3)), np.zeros((0, 3), np.int64)
-    points = vtk_to_numpy(out.GetPoints().GetData()).astype(float)
-    triangles = vtk_to_numpy(out.GetPolys().GetConnectivityArray()).astype(np.int64).reshape(-1, 3)
-    return points, triangles
+    return triangle_arrays(triangulate(poly))
 
 
 def edge_counts(poly: vtkPolyData) -> tuple[int, int]:
@@ -273,16 +249,6 @@ def _triangulated(poly: vtkPolyData) -> vtkPolyData:
     tri.SetInputData(poly)
     tri.Update()
     return tri.GetOutput()
-
-
-def _signed_volume(points: np.ndarray, triangles: np.ndarray) -> float:
-    a, b, c = (points[triangles[:, n]] for n in range(3))
-    return float(np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6.0)
-
-
-def _outward(points: np.ndarray, triangles: np.ndarray) -> np.ndarray:
-    """Triangles wound so the closed mesh has positive volume (normals outward)."""
-    return triangles[:, ::-1].copy() if _signed_volume(points, triangles) < 0 else triangles
 
 
 def merge_lungs(meshes: dict[str, vtkPolyData]) -> vtkPolyData:
@@ -406,7 +372,7 @@ def prism(polygon: np.ndarray, embed, range_mm: tuple[float, float]) -> vtkPolyD
     nxt = np.roll(ring, -1)
     sides = np.vstack([np.column_stack([nxt, ring, ring + n]), np.column_stack([nxt, ring + n, nxt + n])])
     triangles = np.vstack([cap, cap[:, ::-1] + n, sides])
-    return polydata_from_arrays(points, _outward(points, triangles))
+    return polydata_from_arrays(points, outward(points, triangles))
 
 
 def extrude_contour(contour_px: np.ndarray, frame: ImageFrame, a_range_mm: tuple[float, float]) -> vtkPolyData:
@@ -680,7 +646,7 @@ def mask_to_mesh(mask: np.ndarray, grid: WorkGrid, smoothing_mm: float, level: f
     v = grid.voxel_mm
     ras = np.stack([-(index[:, 1] + 0.5) * v, -(index[:, 2] + 0.5) * v, -(index[:, 0] + 0.5) * v], axis=1)
     faces = faces.astype(np.int64)
-    return polydata_from_arrays(ras, _outward(ras, faces))
+    return polydata_from_arrays(ras, outward(ras, faces))
 
 
 # --- the stage ------------------------------------------------------------------------------

@@ -222,17 +222,19 @@ class RibCage:
 
     def merged(self):
         """All ribs in one mesh with cell array ``rib`` = n (left) or 12 + n (right), as the truth labels."""
+        from .scores import polydata_from_arrays, triangle_arrays
+
         points, triangles, labels, offset = [], [], [], 0
         for name, mesh in self.meshes.items():
             side, number = parse_rib_name(name)
-            p, tri = _mesh_arrays(mesh)
+            p, tri = triangle_arrays(mesh)
             points.append(p)
             triangles.append(tri + offset)
             labels.append(np.full(len(tri), rib_label(side, number), np.int32))
             offset += len(p)
         if not points:
-            return _polydata(np.zeros((0, 3)), np.zeros((0, 3), np.int64))
-        mesh = _polydata(np.concatenate(points), np.concatenate(triangles))
+            return polydata_from_arrays(np.zeros((0, 3)), np.zeros((0, 3), np.int64))
+        mesh = polydata_from_arrays(np.concatenate(points), np.concatenate(triangles))
         _add_cell_array(mesh, "rib", np.concatenate(labels))
         return mesh
 
@@ -1036,32 +1038,9 @@ def tube_mesh(vertices: np.ndarray):
     n, m, _ = vertices.shape
     points = np.concatenate([vertices.reshape(-1, 3), vertices[0].mean(0, keepdims=True),
                              vertices[-1].mean(0, keepdims=True)])
-    triangles = tube_triangles(n, m)
-    if _signed_volume(points, triangles) < 0:
-        triangles = triangles[:, ::-1].copy()
-    return _polydata(points, triangles)
+    from .scores import outward, polydata_from_arrays
 
-
-def _signed_volume(points: np.ndarray, triangles: np.ndarray) -> float:
-    a, b, c = (points[triangles[:, i]] for i in range(3))
-    return float(np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6.0)
-
-
-def _polydata(points: np.ndarray, triangles: np.ndarray):
-    from vtkmodules.util.numpy_support import numpy_to_vtk, numpy_to_vtkIdTypeArray
-    from vtkmodules.vtkCommonCore import vtkPoints
-    from vtkmodules.vtkCommonDataModel import vtkCellArray, vtkPolyData
-
-    vtk_points = vtkPoints()
-    vtk_points.SetData(numpy_to_vtk(np.ascontiguousarray(points, dtype=np.float64), deep=True))
-    cells = vtkCellArray()
-    offsets = np.arange(0, 3 * len(triangles) + 1, 3, dtype=np.int64)
-    cells.SetData(numpy_to_vtkIdTypeArray(offsets, deep=True),
-                  numpy_to_vtkIdTypeArray(np.ascontiguousarray(triangles.ravel(), dtype=np.int64), deep=True))
-    mesh = vtkPolyData()
-    mesh.SetPoints(vtk_points)
-    mesh.SetPolys(cells)
-    return mesh
+    return polydata_from_arrays(points, outward(points, tube_triangles(n, m)))
 
 
 def _add_cell_array(mesh, name: str, values: np.ndarray) -> None:
@@ -1070,14 +1049,6 @@ def _add_cell_array(mesh, name: str, values: np.ndarray) -> None:
     array = numpy_to_vtk(np.ascontiguousarray(values), deep=True)
     array.SetName(name)
     mesh.GetCellData().AddArray(array)
-
-
-def _mesh_arrays(mesh) -> tuple[np.ndarray, np.ndarray]:
-    from vtkmodules.util.numpy_support import vtk_to_numpy
-
-    points = vtk_to_numpy(mesh.GetPoints().GetData()).astype(float)
-    triangles = vtk_to_numpy(mesh.GetPolys().GetConnectivityArray()).astype(np.int64).reshape(-1, 3)
-    return points, triangles
 
 
 def write_ribs_vtp(path, cage: RibCage) -> None:

@@ -19,7 +19,7 @@ from scipy.spatial import cKDTree
 from skimage.measure import marching_cubes
 from vtkmodules.util.numpy_support import numpy_to_vtk, vtk_to_numpy
 from vtkmodules.vtkCommonCore import vtkPoints
-from vtkmodules.vtkCommonDataModel import vtkPolyData
+from vtkmodules.vtkCommonDataModel import vtkCellArray, vtkPolyData
 from vtkmodules.vtkFiltersCore import vtkTriangleFilter
 from vtkmodules.vtkImagingStencil import vtkImageStencilToImage, vtkPolyDataToImageStencil
 
@@ -80,7 +80,7 @@ def select_label(truth_labels, label=None) -> np.ndarray:
 
 
 # --- meshes -------------------------------------------------------------------------
-def _triangulate(polydata) -> vtkPolyData:
+def triangulate(polydata) -> vtkPolyData:
     """A copy of the mesh with polygons and strips split into triangles (vertices and lines dropped)."""
     if not isinstance(polydata, vtkPolyData):
         raise MaskError(f"predicted mesh is a {type(polydata).__name__}, not a vtkPolyData")
@@ -92,13 +92,45 @@ def _triangulate(polydata) -> vtkPolyData:
     return tri.GetOutput()
 
 
-def _triangles(mesh: vtkPolyData) -> tuple[np.ndarray, np.ndarray]:
-    """(points (N,3) mm, triangles (M,3) point ids) of a triangulated mesh."""
+def triangle_arrays(mesh: vtkPolyData) -> tuple[np.ndarray, np.ndarray]:
+    """(points (N,3) mm, triangles (M,3) point ids) of a triangulated mesh (empty arrays stay empty)."""
     if mesh.GetNumberOfPoints() == 0 or mesh.GetNumberOfPolys() == 0:
-        raise MaskError("predicted mesh has no triangles")
+        return np.zeros((0, 3)), np.zeros((0, 3), np.int64)
     points = vtk_to_numpy(mesh.GetPoints().GetData()).astype(float)
     triangles = vtk_to_numpy(mesh.GetPolys().GetConnectivityArray()).astype(np.int64).reshape(-1, 3)
     return points, triangles
+
+
+def mesh_triangles(mesh: vtkPolyData) -> tuple[np.ndarray, np.ndarray]:
+    """``triangle_arrays`` of a triangulated mesh that must have triangles (scoring an empty one is an error)."""
+    if mesh.GetNumberOfPoints() == 0 or mesh.GetNumberOfPolys() == 0:
+        raise MaskError("predicted mesh has no triangles")
+    return triangle_arrays(mesh)
+
+
+def polydata_from_arrays(points: np.ndarray, triangles: np.ndarray) -> vtkPolyData:
+    """A triangle ``vtkPolyData`` of (N,3) points (mm) and (M,3) point ids."""
+    poly = vtkPolyData()
+    vtk_points = vtkPoints()
+    vtk_points.SetData(numpy_to_vtk(np.ascontiguousarray(points, dtype=float), deep=True))
+    poly.SetPoints(vtk_points)
+    triangles = np.ascontiguousarray(triangles, dtype=np.int64).reshape(-1, 3)
+    cells = vtkCellArray()
+    offsets = np.arange(0, 3 * len(triangles) + 1, 3, dtype=np.int64)
+    cells.SetData(numpy_to_vtk(offsets, deep=True), numpy_to_vtk(triangles.ravel(), deep=True))
+    poly.SetPolys(cells)
+    return poly
+
+
+def signed_volume(points: np.ndarray, triangles: np.ndarray) -> float:
+    """Signed volume (mm³) of a closed triangle mesh: positive when its normals point outward."""
+    a, b, c = (points[triangles[:, n]] for n in range(3))
+    return float(np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6.0)
+
+
+def outward(points: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """Triangles wound so the closed mesh has positive volume (normals outward)."""
+    return triangles[:, ::-1].copy() if signed_volume(points, triangles) < 0 else triangles
 
 
 def voxelize_mesh(polydata, shape, voxel_mm: float) -> np.ndarray:
@@ -107,8 +139,8 @@ def voxelize_mesh(polydata, shape, voxel_mm: float) -> np.ndarray:
     shape = tuple(int(n) for n in shape)
     if len(shape) != 3 or min(shape) < 1:
         raise MaskError(f"volume shape {shape} is not three positive sizes")
-    mesh = _triangulate(polydata)
-    points = _triangles(mesh)[0]
+    mesh = triangulate(polydata)
+    points = mesh_triangles(mesh)[0]
     # Index space (i, j, k) as VTK (x, y, z): origin 0, spacing 1, voxel centres on integers.
     index_points = vtkPoints()
     index_points.SetData(numpy_to_vtk(np.ascontiguousarray(ras_to_volume_index(points, v)), deep=True))
@@ -134,7 +166,7 @@ def voxelize_mesh(polydata, shape, voxel_mm: float) -> np.ndarray:
 def mesh_surface_points(polydata, spacing_mm: float = 0.5, seed: int = 0) -> np.ndarray:
     """(N,3) RAS points (mm) on a mesh: its vertices plus about one area-uniform sample per ``spacing_mm``²."""
     s = check_spacing(spacing_mm, "surface sampling spacing")[0]
-    points, triangles = _triangles(_triangulate(polydata))
+    points, triangles = mesh_triangles(triangulate(polydata))
     a, b, c = (points[triangles[:, n]] for n in range(3))
     areas = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
     total = float(areas.sum())

@@ -444,9 +444,9 @@ def voxelize_closed_mesh(mesh, shape, voxel_mm: float) -> np.ndarray:
     surface crossings on the ray along ``k`` before them (scan-line parity, like
     ``scores.voxelize_mesh`` but computed only inside the mesh's bounding box)."""
     from .geometry import ras_to_volume_index
-    from .scores import _triangles, _triangulate
+    from .scores import mesh_triangles, triangulate
 
-    points, triangles = _triangles(_triangulate(mesh))
+    points, triangles = mesh_triangles(triangulate(mesh))
     ray_i, ray_j, depth = _ray_crossings(ras_to_volume_index(points, voxel_mm), triangles)
     mask = np.zeros(shape, bool)
     keep = (ray_i >= 0) & (ray_i < shape[0]) & (ray_j >= 0) & (ray_j < shape[1])
@@ -469,9 +469,9 @@ def surface_voxels(mesh, shape, voxel_mm: float) -> np.ndarray:
     """Bool frame mask of the voxels a mesh's surface passes through (RAS mm mesh): every
     triangle sampled on a barycentric grid no coarser than half a voxel."""
     from .geometry import ras_to_volume_index
-    from .scores import _triangles, _triangulate
+    from .scores import mesh_triangles, triangulate
 
-    points, triangles = _triangles(_triangulate(mesh))
+    points, triangles = mesh_triangles(triangulate(mesh))
     corners = [ras_to_volume_index(points, voxel_mm)[triangles[:, n]] for n in range(3)]
     longest = np.max([np.linalg.norm(corners[n] - corners[n - 1], axis=1) for n in range(3)], axis=0)
     steps = np.maximum(np.ceil(longest / SURFACE_SAMPLE_VOXELS).astype(np.int64), 1)
