@@ -51,17 +51,21 @@ def test_finds_both_lungs_at_every_resolution(spacing):
 def test_every_stage_is_kept_and_refinement_does_not_hurt():
     radiograph, left, right = synthetic_pa(1.0)
     result = lf.segment_lung_fields(radiograph)
-    assert list(result.stages) == ["initial", "paper_discretized", "paper_refined", "discretized", "refined", "closed"]
+    assert list(result.stages) == ["initial", "paper_discretized", "paper_refined", "discretized", "refined",
+                                   "mediastinum", "closed"]
     snapped = lf.segment_lung_fields(radiograph, lf.LungFieldParameters(edge_snap=True))
     assert "edges" in snapped.stages and scores.dice(snapped.stages["edges"], left | right) > 0.95
     truth = left | right
     dice = {name: scores.dice(mask, truth) for name, mask in result.stages.items()}
     # on this phantom's sharp steps the chest-wall rule (made for ramps) moves the border out by about 1 mm
     assert dice["refined"] >= dice["discretized"] - 0.015
+    assert dice["mediastinum"] >= dice["refined"] - 0.002  # uniform dark lung next to the spine is kept
     assert dice["closed"] >= dice["refined"] - 0.002  # these ellipses have no notch to close
     assert np.array_equal(result.stages["closed"], result.mask)
     unclosed = lf.segment_lung_fields(radiograph, lf.LungFieldParameters(notch_closing_mm=0))
-    assert "closed" not in unclosed.stages and np.array_equal(unclosed.stages["refined"], unclosed.mask)
+    assert "closed" not in unclosed.stages and np.array_equal(unclosed.stages["mediastinum"], unclosed.mask)
+    no_prior = lf.segment_lung_fields(radiograph, lf.LungFieldParameters(right_mediastinum_mm=0, left_mediastinum_mm=0))
+    assert "mediastinum" not in no_prior.stages and "closed" in no_prior.stages
 
 
 def test_close_notches_fills_narrow_notches_only():
@@ -78,9 +82,57 @@ def test_close_notches_fills_narrow_notches_only():
     assert closed[10, 10] == lf.RIGHT  # convex corners are kept
 
 
-def test_bad_notch_radius_is_refused():
-    with pytest.raises(XrayReconError, match="notch_closing_mm"):
-        lf.LungFieldParameters(notch_closing_mm=-1.0)
+@pytest.mark.parametrize("name, value", [("notch_closing_mm", -1.0), ("right_mediastinum_mm", -5.0),
+                                         ("left_mediastinum_mm", float("nan")), ("mediastinum_extent", 1.5),
+                                         ("mediastinum_evidence", -0.1)])
+def test_bad_lengths_and_shares_are_refused(name, value):
+    with pytest.raises(XrayReconError, match=name):
+        lf.LungFieldParameters(**{name: value})
+
+
+def mediastinum_phantom(tilt=0.0):
+    """1 mm grid, 300 x 300 mm: two dark lungs, a bright spine whose centre runs at col 150 + tilt * row, and
+    beside it on the patient's right (image left) a faint vertical band 20-38 mm from it (a vena cava)."""
+    rows, cols = np.mgrid[0:300, 0:300].astype(float)
+    centre = 150 + tilt * rows
+    image = np.full((300, 300), 0.6, np.float32)
+    labels = np.zeros((300, 300), np.uint8)
+    lungs = (rows > 40) & (rows < 260)
+    labels[lungs & (cols < centre - 12) & (cols > 30)] = lf.RIGHT
+    labels[lungs & (cols > centre + 12) & (cols < 270)] = lf.LEFT
+    image[labels > 0] = 0.25
+    image[np.abs(cols - centre) <= 12] = 0.85
+    cava = (labels == lf.RIGHT) & (cols > centre - 38) & (cols < centre - 20) & (rows < 120)
+    image[cava] = 0.32
+    return image, labels, cava, centre
+
+
+@pytest.mark.parametrize("tilt", [0.0, 0.05])
+def test_spine_centre_line_follows_a_tilted_spine(tilt):
+    from XrayRibLungReconLib.lung_field_priors import spine_centre_line
+
+    image, labels, _, centre = mediastinum_phantom(tilt)
+    slope, intercept = spine_centre_line(image, labels, 1.0)
+    assert slope == pytest.approx(tilt, abs=0.01) and intercept == pytest.approx(150, abs=1.5)
+    assert spine_centre_line(image, np.where(labels == lf.LEFT, 0, labels).astype(np.uint8), 1.0) is None
+
+
+def test_superior_mediastinum_prior_takes_off_the_vena_cava_only():
+    from XrayRibLungReconLib.lung_field_priors import superior_mediastinum_prior
+
+    image, labels, cava, centre = mediastinum_phantom(0.02)
+    kept = superior_mediastinum_prior(image, labels, 1.0, 30.0, 15.0, 0.4, 0.05)
+    cols, rows = np.arange(300)[None, :], np.arange(300)[:, None]
+    near = cava & (cols > centre - 29) & (rows < 105)  # 15 mm from the band's end
+    assert near.any() and not (kept[near] > 0).any()  # the faint band within 30 mm of the spine is taken off
+    assert (kept[cava & (cols < centre - 31)] == lf.RIGHT).all()  # farther out it stays
+    from scipy import ndimage
+
+    dark = (labels > 0) & ~ndimage.binary_dilation(cava, iterations=3) & ~(np.abs(cols - centre) < 15)
+    assert (kept[dark] == labels[dark]).all()  # dark lung stays, but for 3 mm at the band's and the spine's edges
+    assert (kept[200:] == labels[200:]).all()  # below the superior mediastinum nothing changes
+    off = superior_mediastinum_prior(image, labels, 1.0, 0.0, 0.0, 0.4, 0.05)
+    assert np.array_equal(off, labels)
 
 
 def test_contours_are_discretized_every_half_rbar_from_the_top():

@@ -7,7 +7,11 @@ Simulates PA radiographs of the reference CT over a sweep of detector spacings
 lung fields and scores every stage against ``lung_mask_pa`` (the lung field a
 radiologist draws): pixel accuracy and Dice, with the source paper's accuracies
 beside ours, the time per image, the final scores per contrast curve, spacing and
-rotation, and whether refinement ever lowered a score.
+rotation, and whether refinement ever lowered a score. Last, the **real-style exports**:
+the 0.7 mm simulations (each rotation, display gamma 1.3) saved as 8-bit JPEGs without
+spacing, 256/512/1024 px high, plain (quality 90), with a 4 % dark border (quality 75) or
+a burned-in white text label (quality 60), loaded as a user's file would be and scored
+against the truth resized to the export (nearest neighbour). These are not real radiographs.
 
 The projection is the slow part and depends only on spacing and rotation, so by
 default the CT is projected once per (spacing, rotation) at gamma 1 without noise and
@@ -19,13 +23,16 @@ the gamma-1 image. ``--exact`` simulates every setting directly instead (slower)
 
 import argparse
 import itertools
+import logging
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 
 from XrayRibLungReconLib import scores
 from XrayRibLungReconLib.lung_fields import segment_lung_fields
-from XrayRibLungReconLib.radiograph import Radiograph
+from XrayRibLungReconLib.radiograph import PA, Radiograph, load_radiograph
 from XrayRibLungReconLib.reference_ct import fetch_reference_ct
 from XrayRibLungReconLib.simulation import SimulationSettings, load_ct, simulate
 
@@ -54,20 +61,82 @@ def displayed(linear: Radiograph, noise: float, gamma: float, seed: int = 0) -> 
 
 
 def simulated_cases(ct, settings_list, exact: bool):
-    """Yield (setting, PA radiograph, truth mask) for every setting of the sweep."""
-    projected = {}
+    """Yield (setting, PA radiograph, truth mask, gamma-1 noise-free PA) for every setting of the sweep."""
+    projected, seen = {}, set()
     for spacing, rotation, noise, gamma in settings_list:
         if exact:
+            first = spacing == EXPORT_SPACING and (spacing, rotation) not in seen
+            seen.add((spacing, rotation))
             sim = simulate(ct, SimulationSettings(spacing_mm=spacing, rotation_deg=rotation, noise=noise,
                                                   gamma=gamma))
-            yield (spacing, rotation, noise, gamma), sim.pa, sim.truth_masks["lung_mask_pa"]
+            linear = simulate(ct, SimulationSettings(spacing_mm=spacing, rotation_deg=rotation, noise=0.0,
+                                                     gamma=1.0)).pa if first else None
+            yield (spacing, rotation, noise, gamma), sim.pa, sim.truth_masks["lung_mask_pa"], linear
             continue
         if (spacing, rotation) not in projected:
             projected.clear()
             sim = simulate(ct, SimulationSettings(spacing_mm=spacing, rotation_deg=rotation, noise=0.0, gamma=1.0))
             projected[(spacing, rotation)] = (sim.pa, sim.truth_masks["lung_mask_pa"])
         linear, truth = projected[(spacing, rotation)]
-        yield (spacing, rotation, noise, gamma), displayed(linear, noise, gamma), truth
+        yield (spacing, rotation, noise, gamma), displayed(linear, noise, gamma), truth, linear
+
+
+EXPORT_HEIGHTS = (256, 512, 1024)
+EXPORT_VARIANTS = {"plain": 90, "dark border": 75, "text label": 60}  # variant -> JPEG quality
+EXPORT_SPACING, EXPORT_GAMMA = 0.7, 1.3
+
+
+def exported(pa: Radiograph, truth: np.ndarray, height: int, variant: str, folder: Path):
+    """``pa`` saved as an 8-bit JPEG ``height`` px high (no spacing), with ``variant``; returns the
+    loaded radiograph and the truth resized to it."""
+    from PIL import Image, ImageDraw
+
+    pixels = pa.pixels.astype(np.float64)
+    scaled = np.uint8(np.round(255 * (pixels - pixels.min()) / (pixels.max() - pixels.min())))
+    width = int(round(pa.shape[1] * height / pa.shape[0]))
+    image = Image.fromarray(scaled).resize((width, height), Image.BILINEAR)
+    if variant == "dark border":
+        array = np.asarray(image).copy()
+        border = max(2, int(0.04 * height))
+        array[:border], array[-border:], array[:, :border], array[:, -border:] = 0, 0, 0, 0
+        image = Image.fromarray(array)
+    if variant == "text label":
+        ImageDraw.Draw(image).rectangle([int(0.04 * width), int(0.04 * height), int(0.3 * width),
+                                         int(0.1 * height)], fill=255)
+    path = folder / f"pa_{height}_{variant.replace(' ', '_')}.jpg"
+    image.save(path, quality=EXPORT_VARIANTS[variant])
+    resized_truth = np.asarray(Image.fromarray(truth).resize((width, height), Image.NEAREST))
+    return load_radiograph(path, PA), resized_truth
+
+
+def real_style_exports(cases: dict) -> None:
+    """Score the final stage on JPEG exports of ``cases`` ({rotation: (linear PA, truth)})."""
+    if not cases:
+        return
+    logging.getLogger("XrayRibLungReconLib.radiograph").setLevel(logging.ERROR)  # "no pixel spacing": meant so
+    print(f"\nreal-style exports ({EXPORT_SPACING} mm simulations, gamma {EXPORT_GAMMA}, JPEG, no spacing): "
+          "final stage accuracy / Dice")
+    rows = []
+    with tempfile.TemporaryDirectory() as folder:
+        for rotation, (linear, truth) in sorted(cases.items()):
+            pa = displayed(linear, 0.0, EXPORT_GAMMA)
+            line = []
+            for height, variant in itertools.product(EXPORT_HEIGHTS, EXPORT_VARIANTS):
+                image, resized = exported(pa, truth, height, variant, Path(folder))
+                try:
+                    mask = segment_lung_fields(image).mask
+                except ValueError as exc:
+                    line.append(f"{height} {variant}: FAILED ({exc})")
+                    continue
+                rows.append((rotation, scores.pixel_accuracy(mask, resized), scores.dice(mask, resized)))
+                line.append(f"{height} {variant} {rows[-1][1]:.4f}/{rows[-1][2]:.4f}")
+            print(f"  rot {rotation:+3.0f}: " + ", ".join(line))
+    values = np.array(rows)
+    for rotation in sorted(set(values[:, 0])):
+        part = values[values[:, 0] == rotation]
+        print(f"  rot {rotation:+3.0f} mean {part[:, 1].mean():.4f} / {part[:, 2].mean():.4f}")
+    print(f"  all {len(values)} exports: accuracy mean {values[:, 1].mean():.4f} (min {values[:, 1].min():.4f}), "
+          f"Dice mean {values[:, 2].mean():.4f} (min {values[:, 2].min():.4f})")
 
 
 def summary(title: str, groups: dict) -> None:
@@ -85,11 +154,13 @@ def main() -> None:
     reference = fetch_reference_ct()
     ct = load_ct(reference.ct_path, reference.labels_path, reference.label_names())
     settings_list = sorted(sweep(args.quick), key=lambda s: (s[0], s[1]))
-    results, seconds, lowered = {}, [], []
+    results, seconds, lowered, exports = {}, [], [], {}
     by = {"gamma": {}, "spacing mm": {}, "rotation deg": {}, "noise": {}}
     print(f"{'spacing':>7} {'rot':>4} {'noise':>5} {'gamma':>5} {'px':>9} {'cpu s':>6}  accuracy / Dice per stage")
-    for (spacing, rotation, noise, gamma), pa, truth in simulated_cases(ct, settings_list, args.exact):
+    for (spacing, rotation, noise, gamma), pa, truth, linear in simulated_cases(ct, settings_list, args.exact):
         setting = f"{spacing:7.2f} {rotation:4.0f} {noise:5.2f} {gamma:5.1f}"
+        if linear is not None and spacing == EXPORT_SPACING and rotation not in exports:
+            exports[rotation] = (linear, truth)
         if not seconds:  # warm-up, untimed: the first call also imports scikit-image
             try:
                 segment_lung_fields(pa)
@@ -128,6 +199,7 @@ def main() -> None:
         print(f"time for a ~1024 px image ({len(large)} images, OMP_NUM_THREADS=1 advised): CPU mean "
               f"{large[:, 1].mean():.2f} s, max {large[:, 1].max():.2f} s; wall mean {large[:, 0].mean():.2f} s, "
               f"max {large[:, 0].max():.2f} s (wall time includes waiting for a shared CPU)")
+    real_style_exports(exports)
     print("targets: accuracy >= 0.985 and Dice >= 0.96 after refinement; under 0.5 s per 1024 px image")
 
 

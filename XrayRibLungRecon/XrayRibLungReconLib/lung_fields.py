@@ -8,9 +8,11 @@ refinement of the lower inner boundary. **Beyond** the paper, every boundary poi
 (not only the lower inner ones) is placed by its own intensity profile with a rule for
 the part of the lung it faces (``place_boundary``), notches narrower than 30 mm are then
 closed (``close_notches``: hilar vessels and sharp cardiophrenic angles), and images
-finer than 1 mm are segmented on a 1 mm grid. A marker watershed on the gradient magnitude
-(``LungFieldParameters.edge_snap``) is kept as an option; on the simulated sweep it made
-the profile placement worse, so it is off by default.
+finer than 1 mm are segmented on a 1 mm grid. Before the closing, the upper lung fields are
+kept a minimum distance from the spine's centre line where the image is brighter than lung
+(``lung_field_priors.superior_mediastinum_prior``: the superior vena cava's shoulder). A marker
+watershed on the gradient magnitude (``LungFieldParameters.edge_snap``) is kept as an option;
+on the simulated sweep it made the profile placement worse, so it is off by default.
 
 Lengths are in mm (converted with the pixel spacing) or in units of ``rbar``, the
 mean rib spacing, so results do not depend on resolution. Before the ribs are
@@ -61,10 +63,23 @@ class LungFieldParameters:
     max_area_fraction: float = 0.7  # a "lung field" larger than this share of the image is refused
     working_spacing_mm: float | None = 1.0  # finer images are segmented at this spacing, then mapped back
     notch_closing_mm: float = 15.0  # beyond: close notches narrower than twice this radius (0 = off)
+    # beyond: the superior mediastinum prior (lung_field_priors); minimum distance of each upper lung's
+    # medial border from the spine's centre line (0 = off): trachea half-width + vena cava on the right
+    right_mediastinum_mm: float = 30.0
+    left_mediastinum_mm: float = 15.0  # about the vertebral body's half-width
+    mediastinum_extent: float = 0.4  # the top share of the lung-field height it applies to (above the hila)
+    mediastinum_evidence: float = 0.05  # only pixels brighter than lung by this share of the spine-lung contrast
 
     def __post_init__(self):
-        if not np.isfinite(self.notch_closing_mm) or self.notch_closing_mm < 0:
-            raise InputImageError(f"notch_closing_mm must be a length >= 0 mm, got {self.notch_closing_mm}")
+        lengths = {"notch_closing_mm": self.notch_closing_mm, "right_mediastinum_mm": self.right_mediastinum_mm,
+                   "left_mediastinum_mm": self.left_mediastinum_mm}
+        for name, value in lengths.items():
+            if not np.isfinite(value) or value < 0:
+                raise InputImageError(f"{name} must be a length >= 0 mm, got {value}")
+        shares = {"mediastinum_extent": self.mediastinum_extent, "mediastinum_evidence": self.mediastinum_evidence}
+        for name, value in shares.items():
+            if not np.isfinite(value) or not 0 <= value <= 1:
+                raise InputImageError(f"{name} must be a share between 0 and 1, got {value}")
 
 
 @dataclass
@@ -539,7 +554,7 @@ def segment_lung_fields(radiograph: Radiograph, params: LungFieldParameters | No
     if params.working_spacing_mm and spacing < 0.95 * params.working_spacing_mm:
         return _at_working_spacing(radiograph, params, progress)
     rbar_px, rbar_source = estimate_rbar_px(radiograph, params.rbar_mm)
-    image = normalize_intensity(radiograph.pixels)
+    image = unsmoothed = normalize_intensity(radiograph.pixels)
     if params.presmooth_mm > 0:
         image = ndimage.gaussian_filter(image, params.presmooth_mm / spacing)
     report(0.1, "mean threshold and seeds")
@@ -592,6 +607,16 @@ def segment_lung_fields(radiograph: Radiograph, params: LungFieldParameters | No
                                           sigma_px, min_rise) for side, v in contours.items()}
         final = _polygons(contours, image.shape)
         stages["refined"] = final > 0
+    if params.right_mediastinum_mm > 0 or params.left_mediastinum_mm > 0:
+        from .lung_field_priors import superior_mediastinum_prior
+
+        report(0.9, "keeping the superior mediastinum free")
+        final = superior_mediastinum_prior(unsmoothed, final, spacing, params.right_mediastinum_mm,
+                                           params.left_mediastinum_mm, params.mediastinum_extent,
+                                           params.mediastinum_evidence)
+        contours = {side: trace_contour(final == value, vertex_px) for side, value in (("left", LEFT),
+                                                                                       ("right", RIGHT))}
+        stages["mediastinum"] = final > 0
     if params.notch_closing_mm > 0:
         report(0.95, "closing notches of the lung outlines")
         final = close_notches(final, params.notch_closing_mm / spacing)
