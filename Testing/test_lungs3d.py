@@ -34,7 +34,8 @@ def two_lung_mask():
     return disk_mask(FRAME.pa_shape, (50, 35), 15) | disk_mask(FRAME.pa_shape, (50, 85), 15)
 
 
-NO_PRIORS = dict(heart_depth_fraction=0.0, posterior_medial_mm=0.0, posterior_down_fraction=0.0)  # plain support
+NO_PRIORS = dict(heart_depth_fraction=0.0, posterior_medial_mm=0.0, posterior_down_fraction=0.0,
+                 recess_medial_mm=0.0)  # plain support
 
 
 def cage_points():
@@ -233,6 +234,23 @@ def test_anterior_wedge_widens_the_field_medially_in_front_only():
     assert not wedge[50, 55, 40]  # deeper than 35 % of the cage
     assert wedge[50, 35, 11]  # the field itself
     assert not wedge[50, 15, 11] and not wedge[20, 45, 11]  # lateral of the field / rows without the field
+
+
+def test_recess_widens_the_field_medially_at_mid_depth_only():
+    grid = lungs3d.work_grid(FRAME, 2.0)  # voxels = PA px; cage k 10..89 (A -20..-180)
+    cage = lungs3d.hull_mask(lungs3d.cage_hull(cage_points()), grid)
+    right = disk_mask(FRAME.pa_shape, (50, 35), 15)  # medial edge (larger j) at column 50 in row 50
+    recess = lungs3d.medial_recess(right, "right", FRAME, grid, cage, 40.0, (0.35, 0.85))
+    middle = 10 + int(0.6 * 80)  # depth fraction 0.6: the full reach
+    assert recess[50, 68, middle] and not recess[50, 72, middle]  # 36 mm medial yes, 44 mm no
+    assert not recess[50, 60, 12] and not recess[50, 60, 88]  # in front of / behind the depth window
+    assert recess[50, 35, middle] and not recess[50, 15, middle]  # the field itself; not lateral of it
+    with pytest.raises(GeometryError, match="recess_depth"):
+        lungs3d.LungOptions(recess_depth=(0.8, 0.3))
+    with pytest.raises(GeometryError, match="recess_medial_mm"):
+        lungs3d.LungOptions(recess_medial_mm=-1.0)
+    with pytest.raises(GeometryError, match="recess_sides"):
+        lungs3d.LungOptions(recess_sides=("middle",))
 
 
 def test_pa_field_rays_reach_below_the_lateral_fields_dome():

@@ -130,6 +130,15 @@ class LungOptions:
     #   to 0 at ``anterior_medial_fraction`` of the depth (the anterior junction: in front of the great vessels and
     #   the heart the lungs reach toward the sternum's midline, further medially than the mediastinum's widest part)
     anterior_medial_fraction: float = 0.35
+    recess_medial_mm: float = 40.0  # the field widened medially by up to this between the heart and the spine (the
+    #   azygo-oesophageal recess: behind the heart and in front of the vertebral body the right lung reaches toward
+    #   the midline, hidden by the heart in the PA view), peaking at the middle of ``recess_depth`` (depth fractions,
+    #   0 front, 1 back), 0 at its ends; cut by the lateral field when given. Measured on the benchmark's 3 cases
+    #   (true inputs + lateral field, mean distance): off 4.74/4.91/5.22 mm; 30 mm over (0.3, 0.7) 4.71/4.88/5.12;
+    #   40 over (0.35, 0.85) 4.57/4.72/5.02; 45 the same (4.58/4.75/5.00); 40 over (0.4, 0.9) 4.54/4.69/5.06; on the
+    #   left lung too: worse (the convex fill behind the heart already reaches there)
+    recess_depth: tuple = (0.35, 0.85)
+    recess_sides: tuple = ("right",)
     pa_rays_below_dome: bool = True  # with a lateral field: the rays of the drawn PA field meet no organ below the
     #   diaphragm, so there the lateral field only bounds the lung in front, behind and above, not from below (the
     #   lateral field's bottom is the higher dome of the two, the lung beside the dome lies below it)
@@ -171,7 +180,12 @@ class LungOptions:
                                                      and math.isfinite(self.rotation) and abs(self.rotation) <= 45.0):
             raise GeometryError(f"lung option rotation is {self.rotation!r} (an angle must be a number within +-45 "
                                 "degrees)")
-        for name in ("heart_sides", "posterior_medial_sides"):
+        if not self.recess_medial_mm >= 0:
+            raise GeometryError(f"lung option recess_medial_mm is {self.recess_medial_mm} (must not be negative)")
+        if not (len(self.recess_depth) == 2 and 0.0 <= self.recess_depth[0] < self.recess_depth[1] <= 1.0):
+            raise GeometryError(f"lung option recess_depth is {self.recess_depth!r} (must be two depth fractions "
+                                "0 <= front < back <= 1)")
+        for name in ("heart_sides", "posterior_medial_sides", "recess_sides"):
             unknown = set(getattr(self, name)) - set(SIDES)
             if unknown:
                 raise GeometryError(f"lung option {name} names {sorted(unknown)} (sides are 'left', 'right')")
@@ -908,14 +922,31 @@ def medial_distance_mm(region_grid: np.ndarray, side: str, voxel_mm: float) -> n
     return distance
 
 
+def medial_widening(region: np.ndarray, side: str, frame: ImageFrame, grid: WorkGrid, cage: np.ndarray,
+                    allowed_mm: np.ndarray) -> np.ndarray:
+    """Bool grid volume: the cage voxels at most ``allowed_mm`` (grid volume, mm) medial of the PA region's (px)
+    medial edge in their row."""
+    pa = image_on_grid(region.astype(np.float32), frame, grid, "pa") >= 0.5
+    distance = medial_distance_mm(pa, side, grid.voxel_mm)
+    return cage & (allowed_mm > 0) & (distance[:, :, None] <= allowed_mm)
+
+
 def anterior_medial_wedge(region: np.ndarray, side: str, frame: ImageFrame, grid: WorkGrid, cage: np.ndarray,
                           reach_mm: float, fraction: float) -> np.ndarray:
     """Bool grid volume: the PA region (px) widened medially by ``reach_mm`` at the front of the cage, the
     widening shrinking linearly to 0 at ``fraction`` of the depth (a wedge in each axial slice)."""
-    pa = image_on_grid(region.astype(np.float32), frame, grid, "pa") >= 0.5
-    distance = medial_distance_mm(pa, side, grid.voxel_mm)
     allowed = reach_mm * np.clip(1.0 - depth_fraction(cage) / fraction, 0.0, 1.0)
-    return cage & (allowed > 0) & (distance[:, :, None] <= allowed)
+    return medial_widening(region, side, frame, grid, cage, allowed)
+
+
+def medial_recess(region: np.ndarray, side: str, frame: ImageFrame, grid: WorkGrid, cage: np.ndarray,
+                  reach_mm: float, depth: tuple) -> np.ndarray:
+    """Bool grid volume: the PA region (px) widened medially by up to ``reach_mm`` between the depth fractions
+    ``depth`` (front, back), the widening rising linearly from 0 at both ends to ``reach_mm`` at the middle."""
+    front, back = depth
+    middle, half = 0.5 * (front + back), 0.5 * (back - front)
+    allowed = reach_mm * np.clip(1.0 - np.abs(depth_fraction(cage) - middle) / half, 0.0, 1.0)
+    return medial_widening(region, side, frame, grid, cage, allowed)
 
 
 def _posterior_medial_band(region: np.ndarray, side: str, frame: ImageFrame, grid: WorkGrid, options: LungOptions,
@@ -989,6 +1020,12 @@ def lung_support_meshes(fields: dict[str, np.ndarray], hull: vtkPolyData, frame:
                                           options.anterior_medial_fraction)
             wedge &= (image_on_grid(lateral[side].astype(np.float32), frame, grid, "lat") >= 0.5)[:, None, :]
             support |= wedge
+        if options.recess_medial_mm > 0 and side in options.recess_sides:
+            recess = medial_recess(fields[side], side, frame, grid, cage, options.recess_medial_mm,
+                                   options.recess_depth)
+            if lateral is not None:
+                recess &= (image_on_grid(lateral[side].astype(np.float32), frame, grid, "lat") >= 0.5)[:, None, :]
+            support |= recess
         if options.posterior_medial_mm > 0 and side in options.posterior_medial_sides:
             support |= _posterior_medial_band(regions[side], side, frame, grid, options, cage,
                                               None if lateral is None else lateral[side])
