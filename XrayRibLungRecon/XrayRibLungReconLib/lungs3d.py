@@ -22,7 +22,9 @@ behind the heart's notch and the hilum) but carves the notch again over the fron
 of the depth (the heart sits anteriorly); continues each column below the field over the
 back of the depth only, to 15 mm below the lung's own field (the posterior costophrenic
 recess behind the dome); widens the right field toward the spine over the back half
-(the paravertebral lung behind the mediastinum); and, when the lateral lung field is
+(the paravertebral lung behind the mediastinum) and, by up to 40 mm between 35 and 85 % of
+the depth, toward the midline (the azygo-oesophageal recess between the heart and the
+spine); and, when the lateral lung field is
 known, cuts it with the extruded lateral field -- except from below along the drawn PA field's
 own rays: such a ray meets no organ below the diaphragm, while the lateral field's bottom is
 the higher dome of the two, so the lung beside the dome (the costophrenic recesses) lies below
@@ -38,7 +40,9 @@ box where both fields have ended (Dice -0.03 to -0.05); the same symmetric argum
 field's rays below the PA field (Dice -0.01 to -0.03); a paravertebral band to a fixed distance from
 the cage's midline; a hilar carve of the convex fill at mid depth; an anterior band of constant width
 (the wedge is 0.1 mm better); carving the right lung by a notch;
-widening the left lung toward the spine; continuing the columns below the field over the
+widening the left lung toward the spine (also as a recess); the cage's front moved 10-20 mm forward (toward
+the sternum, in front of the chord between the costochondral ends: worse at -5 deg); an outer shell of the cage
+below the fields (the recesses around the domes: far too deep medially, 95 % distance doubled); continuing the columns below the field over the
 whole depth without a lateral field (1.4-1.6 x the volume). Also a two-view tomography reading each ray's lung
 thickness from the image darkness. The display gamma is recovered from the images
 alone (both views integrate the same attenuation per slice), but the no-lung level of
