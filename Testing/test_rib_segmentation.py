@@ -166,3 +166,44 @@ def test_the_path_turns_at_the_lateral_arc_instead_of_running_down_the_chest_wal
     lowest = np.nonzero(mask[:, int(seed[1]) - 2:int(seed[1]) + 3].any(axis=1))[0].max()
     assert (lowest - seed[0]) * SPACING < 60  # without the arc rule: 75 mm down the wall
     assert dice(mask, truth["rib_left_3"]) > 0.6
+
+
+def rib_with_flat_anterior(number, side):
+    """A rib whose arc turns 30 deg below its medial end, then runs 60 mm medially 10 deg downward
+    (an upper rib's anterior part in PA): (arc rows, cols), (anterior rows, cols) px."""
+    sign = 1 if side == "left" else -1
+    phi = np.deg2rad(np.linspace(-90, 30, 300))
+    rows, cols = 30 + number * LEVEL + 26.0 * np.sin(phi), MIDLINE + sign * (15 + 48.0 * np.cos(phi))
+    along = np.linspace(0, 30.0, 100)[1:]
+    return (rows, cols), (rows[-1] + along * np.sin(np.deg2rad(10)), cols[-1] - sign * along * np.cos(np.deg2rad(10)))
+
+
+def test_the_anterior_part_is_followed_medially_from_the_arc():
+    """The polar path about the medial end cannot follow a nearly horizontal anterior part leaving a
+    low arc (its slope limit; without the branch the anterior recall of ribs 3-4 here is 0)."""
+    rows, cols = np.mgrid[0:SHAPE[0], 0:SHAPE[1]].astype(float)
+    lung = np.zeros(SHAPE, bool)
+    for sign in (1, -1):
+        lung |= ((rows - 75) / 60) ** 2 + ((cols - (MIDLINE + sign * 40)) / 32) ** 2 <= 1
+    image = np.where(lung, 0.25, 0.55)
+    image[np.abs(cols - MIDLINE) < 8] = 0.8
+    anterior, seeds = {}, {}
+    for side in ("left", "right"):
+        for number in (2, 3, 4, 5):
+            (r, c), (ra, ca) = rib_with_flat_anterior(number, side)
+            arc = np.zeros(SHAPE, bool)
+            front = np.zeros(SHAPE, bool)
+            for rr, cc in zip(r, c):
+                arc |= (rows - rr) ** 2 + (cols - cc) ** 2 <= 2.5 ** 2
+            for rr, cc in zip(ra, ca):
+                front |= (rows - rr) ** 2 + (cols - cc) ** 2 <= 2.5 ** 2
+            image = image + 0.25 * (arc | front)
+            anterior[f"rib_{side}_{number}"] = front & ~arc
+            i = int(np.argmax(np.abs(c - MIDLINE)))
+            seeds[("L" if side == "left" else "R") + str(number)] = (float(r[i]), float(c[i]))
+    image = image + np.random.default_rng(0).normal(0, 0.01, SHAPE)
+    masks = segment_ribs(image.astype(np.float32), SPACING, seeds, lung_mask=lung)
+    for side in ("left", "right"):
+        for number in (3, 4):
+            name = f"rib_{side}_{number}"
+            assert (masks[name] & anterior[name]).sum() >= 0.8 * anterior[name].sum(), name

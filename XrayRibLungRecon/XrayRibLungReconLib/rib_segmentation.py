@@ -40,10 +40,23 @@ around its lateral arc by its two nearly parallel edges:
    seed on the lateral arc, where the arcs of neighbouring ribs overlap, is also made to
    pass through its rib's band, unless that costs the path more than ``band_score_loss``
    of its score (then the band's number is taken to be wrong).
-5. **Extent and fill**: the anterior part ends where the edge-pair response fades (at most
-   ``max_anterior_drop`` below the lateral arc). Along the path the rib's half-height is
-   the ``h`` with the best response (median smoothed); the mask is filled between the two
-   edges (quadrilaterals between consecutive path steps).
+5. **Anterior part** (``anterior_branch``): in PA the anterior part leaves the lateral arc's lower
+   end and runs medially, flat to steeply downward (more so for the lower ribs); about the medial
+   end it is too flat for the polar path's slope limit, which instead runs on down the chest wall.
+   It is found as a branch off the arc: dynamic programming over columns running medially
+   (``anterior_step_mm``), descending ``anterior_angle_deg`` (from rib ``lower_rib_from`` at least
+   ``lower_rib_min_angle_deg``), each step scoring its edge-pair response less ``anterior_bias`` of
+   the posterior part's median per mm (so it ends where the rib fades) and a cost of turning. It
+   leaves the arc at the node that maximises the arc's score down to it plus the branch's, between
+   ``junction_above_seed_mm`` above the seed and ``junction_below_seed`` x reach below it; the
+   polar path below is dropped. A side's ribs get theirs bottom up, and the other ribs' masks do not
+   count as evidence (an anterior part crosses the posterior parts of the ribs below, it does not
+   run along them).
+6. **Extent and fill**: the rib is kept lateral of ``medial_gap_mm``. Along the path the rib's
+   half-height is the ``h`` with the best response (median smoothed), at least ``flat_min_half_mm``
+   where the path runs within ``flat_within_deg`` of the horizontal (the ray sees the rib's flat
+   side) and at most ``edge_on_max_half_mm`` where steeper (the lateral arc, seen edge on); the mask
+   is filled between the two edges (quadrilaterals between consecutive path steps).
 
 Lengths are in mm and converted with the pixel spacing, so results do not depend on
 the resolution. ``propose_rib_seeds`` proposes seeds from the image (the user corrects
@@ -101,6 +114,19 @@ class RibSegmentationOptions:
     arc_max_angle_deg: float = 5.0  # the posterior part (radius rising) ends this far below the centre at most
     arc_below_seed_deg: float = 5.0  # or this far below the seed's polar angle
     joint_compare_share: float = 0.5  # compared out to this share of the shorter rib's lateral reach
+    anterior_branch: bool = True  # the anterior part: the best branch medially off the lateral arc
+    anterior_occupied: bool = True  # the other ribs' masks do not count as evidence for it
+    anterior_step_mm: float = 4.0  # its column step
+    anterior_turn_cost: float = 0.3  # cost of a 30 deg turn between steps, in bias x step length
+    anterior_angle_deg: tuple = (0.0, 65.0)  # its steps' descent below the horizontal, running medially
+    lower_rib_from: int = 6  # from this rib on the anterior part descends at least
+    lower_rib_min_angle_deg: float = 25.0  # this steeply (to the costal margin)
+    anterior_bias: float = 0.35  # a step scores its response less this share of the posterior part's median
+    flat_within_deg: float = 45.0  # a path step this close to the horizontal sees the rib's flat side
+    flat_min_half_mm: float = 6.5  # there the mask's half-height is at least this (posterior, anterior parts)
+    edge_on_max_half_mm: float = 5.0  # steeper (the lateral arc, seen edge on), at most this
+    junction_below_seed: float = 0.45  # the branch leaves the arc at most this x lateral reach below the seed
+    junction_above_seed_mm: float = 12.0  # and at most this far above it (a jittered click on a rib 8-15 mm tall)
 
 
 @dataclass
@@ -249,19 +275,8 @@ def _polar_problem(features, spacing_mm, centre, side, max_radius_px, options) -
     e_phi = (np.cos(phi)[..., None], -sign * np.sin(phi)[..., None])
     normal_row, normal_col = a * e_r[0] + b * e_phi[0], a * e_r[1] + b * e_phi[1]
     r0, c0 = np.broadcast_to(rows[..., None], a.shape), np.broadcast_to(cols[..., None], a.shape)
-    response = np.full(a.shape, -np.inf)
-    half = np.zeros(a.shape)
-    for half_mm in options.half_heights_mm:
-        h = half_mm / spacing_mm
-        rin, cin = r0 - h * normal_row, c0 - h * normal_col
-        rout, cout = r0 + h * normal_row, c0 + h * normal_col
-        rising = normal_row * _sample(features["grad_row"], rin, cin) + normal_col * _sample(features["grad_col"],
-                                                                                              rin, cin)
-        falling = normal_row * _sample(features["grad_row"], rout, cout) + normal_col * _sample(
-            features["grad_col"], rout, cout)
-        pair = np.minimum(rising, -falling)
-        better = pair > response
-        response[better], half[better] = pair[better], h
+    response, half = _edge_pair(features, r0, c0, normal_row, normal_col,
+                                [h / spacing_mm for h in options.half_heights_mm])
     response = np.where(inside[..., None], response, -0.5)
     gain = response - options.slope_penalty * slope ** 2
     gain[slope > options.max_slope] = -np.inf
@@ -330,6 +345,7 @@ class _RibCandidate:
     start_value: np.ndarray  # (J,) best score starting at each radius at -90 deg
     nxt: np.ndarray
     nxt_phase: np.ndarray
+    on_arc: bool = True  # the seed is on the lateral arc (False: on the posterior part, above the arc)
 
     def medial_rows(self) -> np.ndarray:
         return self.problem.centre[0] - self.problem.radii
@@ -402,9 +418,12 @@ def _seed_variants(features, spacing_mm, key, seed, midline, lung_mask, options,
         banded = _solve_rib(features, spacing_mm, key, seed, midline, seed[0], options, band_point=band_point)
         return [(banded, 0.0), (alone, options.band_score_loss * float(np.max(alone.start_value)))]
     level = LEVEL_MM / spacing_mm
-    return [(_solve_rib(features, spacing_mm, key, seed, midline, seed[0] + 0.5 * k * level, options,
-                        lateral_reach_px=lateral_reach), 0.0)
-            for k in range(int(2 * options.posterior_search_levels) + 1)]
+    variants = [(_solve_rib(features, spacing_mm, key, seed, midline, seed[0] + 0.5 * k * level, options,
+                            lateral_reach_px=lateral_reach), 0.0)
+                for k in range(int(2 * options.posterior_search_levels) + 1)]
+    for candidate, _ in variants:
+        candidate.on_arc = False
+    return variants
 
 
 def _chain_medial_ends(candidates: list[_RibCandidate], spacing_mm: float, options) -> list[int]:
@@ -572,6 +591,192 @@ def _joint_medial_ends(variants: list[list[tuple[_RibCandidate, float]]], spacin
     return [owner[index] for owner, index in zip(owners, chosen[::-1])]
 
 
+
+# --- the anterior part ---------------------------------------------------------------------------
+
+def _edge_pair(features, rows, cols, normal_row, normal_col, half_heights_px):
+    """Edge-pair response (the weaker of the rising edge at ``p - h n`` and the falling one at
+    ``p + h n``) at points ``(rows, cols)`` with unit normals, best over ``half_heights_px``;
+    returns (response, best half-height px)."""
+    response = np.full(np.shape(rows), -np.inf)
+    half = np.zeros(np.shape(rows))
+    for h in half_heights_px:
+        rin, cin = rows - h * normal_row, cols - h * normal_col
+        rout, cout = rows + h * normal_row, cols + h * normal_col
+        rising = normal_row * _sample(features["grad_row"], rin, cin) + normal_col * _sample(features["grad_col"],
+                                                                                              rin, cin)
+        falling = normal_row * _sample(features["grad_row"], rout, cout) + normal_col * _sample(
+            features["grad_col"], rout, cout)
+        pair = np.minimum(rising, -falling)
+        better = pair > response
+        response[better], half[better] = pair[better], h
+    return response, half
+
+
+@dataclass
+class _AnteriorSweep:
+    """The anterior part as rows over columns running medially from the lateral arc's column: nodes
+    (M columns x R rows), the value to go from every node (stopping allowed) and its next row."""
+
+    cols: np.ndarray  # (M,) px, from the arc's column toward the midline
+    rows: np.ndarray  # (R,) px
+    value: np.ndarray  # (M, R, D) best score from the node on, by incoming step (0: stop here)
+    nxt: np.ndarray  # (M, R, D) outgoing step index (-1: the part ends here)
+    step_normal: np.ndarray  # (M, R, D, 2)
+    step_half: np.ndarray  # (M, R, D)
+    step_response: np.ndarray  # (M, R, D)
+    drops: np.ndarray  # (D,) row index change per column step
+
+
+def _anterior_sweep(features, spacing_mm, arc_point, sign, end_col, row_span_px, bias, angles_deg, options,
+                    occupied=None) -> _AnteriorSweep:
+    """Dynamic programming for the anterior part: from every node (column, row) medial of the lateral
+    arc (``arc_point`` row, col px), the best run medially with each step descending by an angle in
+    ``angles_deg`` (low, high) below the horizontal. A step scores its edge-pair response less ``bias``
+    per mm of step (so the part ends where the rib fades). Inside ``occupied`` (bool image: the other
+    ribs found) the response does not count: a rib's anterior part crosses the posterior parts of the
+    ribs below, it does not run along them."""
+    step_c = options.anterior_step_mm / spacing_mm
+    dr = options.radial_step_mm / spacing_mm
+    n_cols = max(2, int(np.floor(sign * (arc_point[1] - end_col) / step_c)) + 1)
+    cols = arc_point[1] - sign * step_c * np.arange(n_cols)
+    rows = arc_point[0] + np.arange(-0.25 * row_span_px, row_span_px + dr, dr)
+    low, high = np.tan(np.deg2rad(angles_deg))
+    drops = np.arange(int(np.ceil(low * step_c / dr - 1e-9)), int(np.floor(high * step_c / dr + 1e-9)) + 1)
+    rise = drops * dr  # row change of each step (px)
+    length = np.hypot(rise, step_c)
+    normal = np.stack([step_c / length, sign * rise / length], axis=1)  # (D, 2): points down (row +)
+    shape = (n_cols, len(rows), len(drops))
+    mid_r = np.broadcast_to(rows[None, :, None] + 0.5 * rise[None, None, :], shape)
+    mid_c = np.broadcast_to(cols[:, None, None] - 0.5 * sign * step_c, shape)
+    nr, nc = np.broadcast_to(normal[:, 0], shape), np.broadcast_to(normal[:, 1], shape)
+    halves = [h / spacing_mm for h in options.half_heights_mm]
+    response, half = _edge_pair(features, mid_r, mid_c, nr, nc, halves)
+    if occupied is not None:
+        r_index = np.clip(np.round(mid_r).astype(int), 0, occupied.shape[0] - 1)
+        c_index = np.clip(np.round(mid_c).astype(int), 0, occupied.shape[1] - 1)
+        response = np.where(occupied[r_index, c_index], np.minimum(response, 0.0), response)
+    length_mm = length * spacing_mm
+    gain = (response - bias) * length_mm[None, None, :]
+    image_rows = features["detail"].shape[0]
+    gain[(mid_r < 0) | (mid_r > image_rows - 1)] = -np.inf
+    angles = np.rad2deg(np.arctan2(rise, step_c))
+    turn = options.anterior_turn_cost * bias * length_mm[None, :] * (
+        (angles[None, :] - angles[:, None]) / 30.0) ** 2  # (incoming, outgoing)
+    n_rows, n_drops = len(rows), len(drops)
+    value = np.zeros((n_cols, n_rows, n_drops))  # (column, row, incoming step)
+    nxt = -np.ones((n_cols, n_rows, n_drops), np.int32)  # the outgoing step (-1: the part ends)
+    index = np.arange(n_rows)
+    for m in range(n_cols - 2, -1, -1):
+        for i, d in enumerate(drops):
+            target = index + d
+            valid = (target >= 0) & (target < n_rows)
+            ahead = np.where(valid, gain[m, :, i] + value[m + 1, np.clip(target, 0, n_rows - 1), i], -np.inf)
+            candidate = ahead[:, None] - turn[None, :, i]
+            better = candidate > value[m]
+            value[m][better] = candidate[better]
+            nxt[m][better] = i
+    return _AnteriorSweep(cols, rows, value, nxt, np.stack([nr, nc], axis=-1), half, response, drops)
+
+
+def _sweep_path(sweep: _AnteriorSweep, m0: int, j0: int):
+    """The anterior run from node (m0, j0): rows, cols, normals, half-heights, responses per node."""
+    rows, cols, normals, halves, responses = [], [], [], [], []
+    m, j = m0, j0
+    k = int(np.argmax(sweep.value[m, j]))  # at the junction: the best incoming direction
+    while m < len(sweep.cols) - 1 and sweep.nxt[m, j, k] >= 0:
+        k = int(sweep.nxt[m, j, k])
+        rows.append(sweep.rows[j])
+        cols.append(sweep.cols[m])
+        normals.append(sweep.step_normal[m, j, k])
+        halves.append(sweep.step_half[m, j, k])
+        responses.append(sweep.step_response[m, j, k])
+        j, m = j + int(sweep.drops[k]), m + 1
+    if rows:
+        rows.append(sweep.rows[j])
+        cols.append(sweep.cols[m])
+        normals.append(normals[-1])
+        halves.append(halves[-1])
+        responses.append(responses[-1])
+    return np.array(rows), np.array(cols), np.array(normals).reshape(-1, 2), np.array(halves), np.array(responses)
+
+
+def anterior_angles_deg(name: str, options) -> tuple[float, float]:
+    """The descent (deg below the horizontal, running medially) allowed to rib ``name``'s anterior
+    part: ``anterior_angle_deg``, but at least ``lower_rib_min_angle_deg`` from rib ``lower_rib_from``
+    on (the lower ribs run steeply down to the costal margin)."""
+    low, high = options.anterior_angle_deg
+    if int(name.rsplit("_", 1)[1]) >= options.lower_rib_from:
+        low = max(low, options.lower_rib_min_angle_deg)
+    return float(low), float(high)
+
+
+def _with_anterior(path: RibPath, features, seed, on_arc, spacing_mm, midline, sign, options,
+                   occupied=None) -> RibPath:
+    """Replace the path's anterior part by the best branch off its lateral arc (``_anterior_sweep``):
+    the branch leaves the arc at the node that maximises the arc's score down to it plus the branch's,
+    at most ``junction_above_seed_mm`` above the seed (a click is on the rib, so on the arc) and at most
+    ``junction_below_seed`` x lateral reach below it (the lateral arc's lower end); for a seed on the
+    posterior part (``on_arc`` False), both from the path's lateral-most point instead (at most one
+    rib level, ``LEVEL_MM``, below the seed). Along the arc each
+    node scores its response less the same bias per mm. The polar path below the junction is dropped
+    (it tends to run on down the chest wall along the arcs of the ribs below)."""
+    lateral = _lateral_index(path, midline, sign)
+    kept = np.nonzero(path.keep)[0]
+    if kept.size < 3 or lateral >= kept[-1]:
+        return path
+    reach = sign * (path.cols[lateral] - midline)
+    posterior = path.response[: lateral + 1]
+    bias = options.anterior_bias * float(np.median(posterior))
+    if not np.isfinite(bias) or bias <= 0:
+        return path
+    end_col = midline + sign * options.medial_gap_mm / spacing_mm
+    span = options.max_anterior_drop * reach
+    sweep = _anterior_sweep(features, spacing_mm, (path.rows[lateral], path.cols[lateral]),
+                            sign, end_col, span, bias, anterior_angles_deg(path.name, options), options, occupied)
+    last = int(kept[-1])
+    seglen = np.hypot(np.diff(path.rows), np.diff(path.cols)) * spacing_mm
+    step_gain = (path.response[:-1] - bias) * seglen
+    along = np.concatenate([[0.0], np.cumsum(step_gain[lateral:last])])  # arc score from lateral to node
+    below = seed[0]
+    if not on_arc:  # a seed on the posterior part is above the arc, by up to about one rib level
+        below = float(np.clip(path.rows[lateral], seed[0], seed[0] + LEVEL_MM / spacing_mm))
+    limit = below + options.junction_below_seed * reach
+    best, best_i, best_node = -np.inf, lateral, None
+    step_c = options.anterior_step_mm / spacing_mm
+    dr = options.radial_step_mm / spacing_mm
+    highest = below - options.junction_above_seed_mm / spacing_mm
+    for offset, i in enumerate(range(lateral, last + 1)):
+        if path.rows[i] < highest:  # the seed is on the rib: the branch leaves the arc about or below it
+            continue
+        if path.rows[i] > limit:
+            break
+        m = int(round(sign * (sweep.cols[0] - path.cols[i]) / step_c))
+        j = int(round((path.rows[i] - sweep.rows[0]) / dr))
+        if not (0 <= m < len(sweep.cols) - 1 and 0 <= j < len(sweep.rows)):
+            continue
+        total = along[offset] + sweep.value[m, j].max()
+        if total > best:
+            best, best_i, best_node = total, i, (m, j)
+    if best_node is None:  # no branch: the rib ends on its arc
+        rows, cols, normals, halves, responses = (np.zeros((0,) + shape) for shape in ((), (), (2,), (), ()))
+    else:
+        rows, cols, normals, halves, responses = _sweep_path(sweep, *best_node)
+    if len(rows) < 2:
+        path.keep[best_i + 1:] = False
+        return path
+    keep = np.concatenate([path.keep[: best_i + 1], np.ones(len(rows) - 1, bool)])
+    window = max(1, int(options.height_smoothing) | 1)
+    halves = ndimage.median_filter(halves, size=window, mode="nearest")
+    out = RibPath(path.name, np.concatenate([path.rows[: best_i + 1], rows[1:]]),
+                  np.concatenate([path.cols[: best_i + 1], cols[1:]]),
+                  np.concatenate([path.normals[: best_i + 1], normals[1:]]),
+                  np.concatenate([path.half_heights_px[: best_i + 1], halves[1:]]),
+                  np.concatenate([path.response[: best_i + 1], responses[1:]]), keep, path.score, dict(path.meta))
+    out.meta["anterior_from"] = best_i
+    return out
+
+
 def _lateral_index(path: RibPath, midline: float, sign: int) -> int:
     return int(np.argmax((path.cols - midline) * sign))
 
@@ -593,6 +798,18 @@ def _trim(path: RibPath, spacing_mm: float, midline: float, sign: int, options) 
     return keep
 
 
+def fill_half_heights(path: RibPath, spacing_mm: float, options) -> np.ndarray:
+    """The mask's half-height (px) along the path: the measured one, at least ``flat_min_half_mm``
+    where the path runs within ``flat_within_deg`` of the horizontal (the posterior and anterior
+    parts, where the ray sees the rib's flat side: its full height, 12-15 mm), at most
+    ``edge_on_max_half_mm`` where steeper (the lateral arc, where the ray runs along the chest wall
+    and the run across is the rib's thickness). Both bounds hedge the path's error, too: a path a
+    few mm off the rib's centre loses less of it."""
+    flat = np.abs(path.normals[:, 0]) >= np.cos(np.deg2rad(options.flat_within_deg))
+    return np.where(flat, np.maximum(path.half_heights_px, options.flat_min_half_mm / spacing_mm),
+                    np.minimum(path.half_heights_px, options.edge_on_max_half_mm / spacing_mm))
+
+
 def _fill(path: RibPath, shape) -> np.ndarray:
     """The mask between the rib's two edges (quadrilaterals between consecutive kept steps)."""
     from skimage import draw
@@ -609,7 +826,7 @@ def _fill(path: RibPath, shape) -> np.ndarray:
     return mask
 
 
-def _finish(candidate: _RibCandidate, start_j: int, spacing_mm, midline, options) -> RibPath:
+def _finish(candidate: _RibCandidate, start_j: int, spacing_mm, midline, options, features=None) -> RibPath:
     path = _trace(candidate.problem, candidate.nxt, candidate.nxt_phase, start_j)
     side, number = candidate.key
     path.name = f"rib_{side}_{number}"
@@ -638,7 +855,7 @@ def track_side(features, spacing_mm, seeds: dict, midline: float, options, lung_
         chosen = pick(candidates, spacing_mm, options)
     paths = {}
     for candidate, start_j in zip(candidates, chosen):
-        path = _finish(candidate, start_j, spacing_mm, midline, options)
+        path = _finish(candidate, start_j, spacing_mm, midline, options, features)
         if options.recentre:
             lateral_row = float(path.rows[_lateral_index(path, midline, candidate.problem.side_sign)])
             again = _solve_rib(features, spacing_mm, candidate.key, candidate.seed, midline, lateral_row, options)
@@ -648,9 +865,31 @@ def track_side(features, spacing_mm, seeds: dict, midline: float, options, lung_
             values = np.where(window & np.isfinite(again.start_value), again.start_value, -np.inf)
             start_j = int(np.argmax(values)) if np.isfinite(values).any() else int(target)
             if np.isfinite(again.start_value[start_j]):
-                path = _finish(again, start_j, spacing_mm, midline, options)
+                path = _finish(again, start_j, spacing_mm, midline, options, features)
         paths[path.name] = path
+    if options.anterior_branch:
+        _add_anterior_parts(paths, features, spacing_mm, {c.key: (c.seed, c.on_arc) for c in candidates}, midline,
+                            options)
     return paths
+
+
+def _add_anterior_parts(paths: dict, features, spacing_mm, seeds: dict, midline, options) -> None:
+    """Give every rib of one side (bottom up: a branch only descends, so it can only take a lower
+    rib's band, and those have claimed theirs) the anterior part branching off its lateral arc
+    (``_with_anterior``), where the other ribs' masks (the paths found, the anterior parts chosen
+    so far) do not count as evidence. ``seeds``: ``{(side, n): ((row, col), on_arc)}``."""
+    shape = features["detail"].shape
+    masks = {name: _fill(path, shape) for name, path in paths.items()}
+    for key in sorted(seeds, key=lambda key: -key[1]):
+        name = f"rib_{key[0]}_{key[1]}"
+        occupied = np.zeros(shape, bool)
+        for other, mask in masks.items():
+            if other != name:
+                occupied |= mask
+        sign = 1 if key[0] == "left" else -1
+        paths[name] = _with_anterior(paths[name], features, *seeds[key], spacing_mm, midline, sign, options,
+                                     occupied if options.anterior_occupied else None)
+        masks[name] = _fill(paths[name], shape)
 
 
 def segment_ribs(pa: np.ndarray, spacing_mm: float, seeds: dict[str, tuple[float, float]],
@@ -693,6 +932,8 @@ def segment_rib_paths(pa, spacing_mm, seeds, lung_mask=None, options=None, progr
             report(0.2 + 0.4 * index, f"following the {side} ribs")
             paths.update(track_side(features, spacing, side_seeds, midline, options, lung, bands))
     report(0.95, "filling the ribs")
+    for path in paths.values():
+        path.half_heights_px = fill_half_heights(path, spacing, options)
     masks = {name: _fill(path, pa.shape) for name, path in paths.items()}
     report(1.0, "ribs done")
     return masks, paths, midline
