@@ -15,6 +15,7 @@ set(MODULE_PYTHON_SCRIPTS
   XrayRibLungReconLib/frame_volume.py
   XrayRibLungReconLib/points.py
   XrayRibLungReconLib/lung_fields.py
+  XrayRibLungReconLib/lung_field_priors.py
   XrayRibLungReconLib/lateral_borders.py
   XrayRibLungReconLib/ribs.py
   XrayRibLungReconLib/cli.py
