@@ -129,7 +129,10 @@ class LungOptions:
     posterior_medial_sides: tuple = ("right",)  # the left lung's notch fill already reaches behind the heart
     posterior_down_fraction: float = 0.4  # the columns continue below the field over this back fraction of the
     #   depth (the posterior costophrenic recess lies below the dome, the anterior one does not)
-    bottom_margin_mm: float | None = 15.0  # ... down to this far below the lung's own field bottom (None: no limit)
+    bottom_margin_mm: float | None = 25.0  # ... down to this far below the lung's own field bottom (None: no limit; the
+    #   posterior recess reaches below the PA view's costophrenic angle): 15 / 20 / 25 / 35 mm -> mean distance
+    #   4.57/4.72/5.02, 4.53/4.72/5.00, 4.55/4.71/4.99, 4.60/4.76/5.00 (a plateau); on 4 held-out settings 25 is
+    #   0.03-0.05 mm better than 15 in each
     anterior_medial_mm: float = 25.0  # the drawn field widened medially by this at the front of the cage, tapering
     #   to 0 at ``anterior_medial_fraction`` of the depth (the anterior junction: in front of the great vessels and
     #   the heart the lungs reach toward the sternum's midline, further medially than the mediastinum's widest part)
