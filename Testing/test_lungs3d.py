@@ -191,8 +191,11 @@ def test_priors_carve_the_heart_in_front_and_reach_down_at_the_back():
     assert p[52, 72, 25] and not q[52, 72, 25]  # notch, front: the heart
     assert q[52, 72, 75]  # notch, back: lung behind the heart
     assert not p[74, 85, 75] and q[74, 85, 75]  # below the field (bottom row 69) at the back: the recess
-    assert not q[74, 85, 25] and not q[86, 85, 75]  # not in front, not beyond 25 mm below the field
-    assert q[78, 85, 75]  # 18 mm below the field, at the back
+    assert not q[74, 85, 25] and not q[81, 85, 75]  # not in front, not beyond 15 mm below the field
+    lateral = np.zeros(FRAME.lateral_shape, bool)
+    lateral[10:95, 5:95] = True  # a lateral field reaching low: the deeper margin applies
+    deep = _mask_of(lungs3d.reconstruct_lungs(pa, cage_points(), FRAME, lateral_lung_mask=lateral), "left")
+    assert deep[78, 85, 75] and not deep[86, 85, 75]  # 18 mm below the field yes, 34 mm no (25 mm margin)
     p, q = _mask_of(plain, "right"), _mask_of(priors, "right")
     assert not p[50, 53, 75] and q[50, 53, 75]  # medial band at the back (field edge at column 50)
     assert not q[50, 53, 25]  # not in front
@@ -313,6 +316,8 @@ def test_bad_options_and_lateral_mask_are_named():
         lungs3d.LungOptions(heart_sides=("middle",))
     with pytest.raises(GeometryError, match="bottom_margin_mm"):
         lungs3d.LungOptions(bottom_margin_mm=-1.0)
+    with pytest.raises(GeometryError, match="bottom_margin_lateral_mm"):
+        lungs3d.LungOptions(bottom_margin_lateral_mm=-1.0)
     with pytest.raises(GeometryError, match="surface_level"):
         lungs3d.LungOptions(surface_level=1.0)
     with pytest.raises(GeometryError, match="anterior_medial_mm"):

@@ -55,7 +55,7 @@ from XrayRibLungReconLib.ribs import measure_ribs
 from XrayRibLungReconLib.scores import volume_scores
 from XrayRibLungReconLib.simulation import SimulationSettings, load_ct, simulate
 
-CASES = [(1.0, 0.0, 0.0), (1.4, 5.0, 0.02), (0.7, -5.0, 0.0), (1.0, -8.0, 0.02)]  # the last: not used to choose defaults
+CASES = [(1.0, 0.0, 0.0), (1.4, 5.0, 0.02), (0.7, -5.0, 0.0), (1.0, -8.0, 0.02)]  # the last not used for defaults
 QUICK = [(1.0, 0.0, 0.0)]
 REDUCTIONS = (0.0, 0.5, 0.7, 0.8, 0.9, 0.95)
 PREVIOUS = {"method": "support", "anterior_medial_mm": 0.0, "pa_rays_below_dome": False,

@@ -42,10 +42,10 @@ the cage's midline; a hilar carve of the convex fill at mid depth; an anterior b
 (the wedge is 0.1 mm better); carving the right lung by a notch;
 widening the left lung toward the spine (also as a recess); the cage's front moved 10-20 mm forward (toward
 the sternum, in front of the chord between the costochondral ends: worse at -5 deg); an outer shell of the cage
-below the fields (the recesses around the domes: far too deep medially, 95 % distance doubled); continuing the columns below the field over the
-whole depth without a lateral field (1.4-1.6 x the volume). Also a two-view tomography reading each ray's lung
-thickness from the image darkness. The display gamma is recovered from the images
-alone (both views integrate the same attenuation per slice), but the no-lung level of
+below the fields (the recesses around the domes: far too deep medially, 95 % distance doubled); continuing
+the columns below the field over the whole depth without a lateral field (1.4-1.6 x the volume). Also a
+two-view tomography reading each ray's lung thickness from the image darkness. The display gamma is recovered
+from the images alone (both views integrate the same attenuation per slice), but the no-lung level of
 a ray is not: interpolated across the field it misses the body's shape, and lateral
 rays also cross the arms, so the thickness estimates correlated only 0.5-0.6 with the
 truth and the lungs came out at a third of their volume. The patient's rotation (``LungOptions.rotation``,
@@ -129,10 +129,12 @@ class LungOptions:
     posterior_medial_sides: tuple = ("right",)  # the left lung's notch fill already reaches behind the heart
     posterior_down_fraction: float = 0.4  # the columns continue below the field over this back fraction of the
     #   depth (the posterior costophrenic recess lies below the dome, the anterior one does not)
-    bottom_margin_mm: float | None = 25.0  # ... down to this far below the lung's own field bottom (None: no limit; the
-    #   posterior recess reaches below the PA view's costophrenic angle): 15 / 20 / 25 / 35 mm -> mean distance
-    #   4.57/4.72/5.02, 4.53/4.72/5.00, 4.55/4.71/4.99, 4.60/4.76/5.00 (a plateau); on 4 held-out settings 25 is
-    #   0.03-0.05 mm better than 15 in each
+    bottom_margin_mm: float | None = 15.0  # ... down to this far below the lung's own field bottom (None: no limit)
+    bottom_margin_lateral_mm: float | None = 25.0  # the same with a lateral field, which bounds the recess itself (its
+    #   bottom at the back is the posterior costophrenic angle, below the PA view's lateral one). With the lateral
+    #   field, 15 / 20 / 25 / 35 mm -> mean distance 4.57/4.72/5.02, 4.53/4.72/5.00, 4.55/4.71/4.99, 4.60/4.76/5.00
+    #   (a plateau), and 25 is 0.03-0.05 mm better than 15 on each of 4 held-out settings; without it 25 was worse
+    #   (5.52/5.86 -> 5.68/6.05 mm, volume +2 points)
     anterior_medial_mm: float = 25.0  # the drawn field widened medially by this at the front of the cage, tapering
     #   to 0 at ``anterior_medial_fraction`` of the depth (the anterior junction: in front of the great vessels and
     #   the heart the lungs reach toward the sternum's midline, further medially than the mediastinum's widest part)
@@ -175,10 +177,10 @@ class LungOptions:
         for name in ("heart_depth_fraction", "posterior_down_fraction", "anterior_medial_fraction"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise GeometryError(f"lung option {name} is {getattr(self, name)} (must be in [0, 1])")
-        if self.posterior_medial_mm < 0 or self.anterior_medial_mm < 0 or (
-                self.bottom_margin_mm is not None and self.bottom_margin_mm < 0):
-            raise GeometryError("lung options posterior_medial_mm, anterior_medial_mm and bottom_margin_mm must not "
-                                "be negative")
+        margins = [m for m in (self.bottom_margin_mm, self.bottom_margin_lateral_mm) if m is not None]
+        if self.posterior_medial_mm < 0 or self.anterior_medial_mm < 0 or any(m < 0 for m in margins):
+            raise GeometryError("lung options posterior_medial_mm, anterior_medial_mm, bottom_margin_mm and "
+                                "bottom_margin_lateral_mm must not be negative")
         if isinstance(self.rotation, str):
             if self.rotation not in ROTATIONS:
                 raise GeometryError(f"lung option rotation is {self.rotation!r} (must be one of "
@@ -993,7 +995,8 @@ def lung_support_meshes(fields: dict[str, np.ndarray], hull: vtkPolyData, frame:
     if lateral_lung_mask is not None:
         lateral = lateral_fields_per_lung(lateral_lung_mask, fields, frame, rotation_deg)
     cage = hull_mask(hull, grid)
-    margin_px = None if options.bottom_margin_mm is None else options.bottom_margin_mm / frame.spacing_mm
+    margin_mm = options.bottom_margin_mm if lateral_lung_mask is None else options.bottom_margin_lateral_mm
+    margin_px = None if margin_mm is None else margin_mm / frame.spacing_mm
     posterior_down = options.extend_down and options.posterior_down_fraction > 0
     extend = options.extend_down and lateral_lung_mask is not None and not posterior_down
     regions = support_fields(fields, options.convex_fields, extend, margin_px if extend else None)
