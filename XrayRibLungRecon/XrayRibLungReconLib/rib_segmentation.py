@@ -104,7 +104,7 @@ class RibSegmentationOptions:
     max_anterior_drop: float = 0.5  # and at most this far below the lateral arc, in units of lateral reach
     height_smoothing: int = 7  # median window (path steps) of the half-height along the rib
     recentre: bool = False  # a second pass about the lateral arc found by the first
-    lateral_arc_share: float = 0.75  # a seed this far out toward the lung's side (at its row) is on the arc
+    lateral_arc_share: float = 0.65  # a seed this far out toward the lung's side (at its row) is on the arc
     posterior_search_levels: float = 2.0  # how far below a posterior seed the lateral arc is sought
     use_posterior_bands: bool = True  # with a lung mask, also pass through the rib's numbered posterior band
     band_score_loss: float = 0.15  # unless that lowers the path's score by more than this share
@@ -723,7 +723,7 @@ def _with_anterior(path: RibPath, features, seed, on_arc, spacing_mm, midline, s
     (it tends to run on down the chest wall along the arcs of the ribs below)."""
     lateral = _lateral_index(path, midline, sign)
     kept = np.nonzero(path.keep)[0]
-    if kept.size < 3 or lateral >= kept[-1]:
+    if kept.size < 3 or lateral > kept[-1]:
         return path
     reach = sign * (path.cols[lateral] - midline)
     posterior = path.response[: lateral + 1]
