@@ -207,3 +207,56 @@ def test_the_anterior_part_is_followed_medially_from_the_arc():
         for number in (3, 4):
             name = f"rib_{side}_{number}"
             assert (masks[name] & anterior[name]).sum() >= 0.8 * anterior[name].sum(), name
+
+
+def test_a_first_rib_seed_is_on_its_arc_whatever_its_share_of_the_lung_width(phantom):
+    """Rib 1 is all arc in PA (its posterior part lies above the lung apex): a click on it well inside the
+    lung's width is still on the arc (one polar problem at its height), unlike the same click on rib 3
+    (the posterior part: centres tried below it). Without the rule rib 1's path ran out along rib 2's arc."""
+    from XrayRibLungReconLib.rib_segmentation import RibSegmentationOptions, _seed_variants, edge_features
+
+    image, _, lung = phantom
+    options = RibSegmentationOptions()
+    features = edge_features(image, SPACING, options)
+    seed = (40.0, MIDLINE + 30.0)  # 60 mm out, about half the lung's width on its row
+    first = _seed_variants(features, SPACING, ("left", 1), seed, MIDLINE, lung, options)
+    third = _seed_variants(features, SPACING, ("left", 3), seed, MIDLINE, lung, options)
+    assert len(first) == 1 and first[0][0].on_arc
+    assert len(third) > 1 and not any(candidate.on_arc for candidate, _ in third)
+
+
+def test_the_anterior_part_may_leave_the_arc_at_its_lateral_most_point():
+    """A rib whose followed path ends at its lateral-most point (rib 1: the polar path fades there) still
+    gets the anterior part running down and medially from that point."""
+    from XrayRibLungReconLib.rib_segmentation import RibPath, RibSegmentationOptions, _with_anterior, edge_features
+
+    rows, cols = np.mgrid[0:SHAPE[0], 0:SHAPE[1]].astype(float)
+    sign, options = 1, RibSegmentationOptions()
+    phi = np.deg2rad(np.arange(-90, 1, 2.0))
+    arc_r, arc_c = 60 + 20 * np.sin(phi), MIDLINE + 15 + 30 * np.cos(phi)  # posterior part up to the arc
+    along = np.linspace(0, 30, 60)
+    front_r, front_c = arc_r[-1] + along * np.sin(np.deg2rad(30)), arc_c[-1] - along * np.cos(np.deg2rad(30))
+    image = np.full(SHAPE, 0.3)
+    front = np.zeros(SHAPE, bool)
+    for rr, cc in zip(np.r_[arc_r, front_r], np.r_[arc_c, front_c]):
+        image[(rows - rr) ** 2 + (cols - cc) ** 2 <= 2.5 ** 2] = 0.6
+    for rr, cc in zip(front_r[10:], front_c[10:]):
+        front |= (rows - rr) ** 2 + (cols - cc) ** 2 <= 1.0
+    features = edge_features(image.astype(np.float32), SPACING, options)
+    tangent = np.gradient(np.stack([arc_r, arc_c], 1), axis=0)
+    normals = np.stack([tangent[:, 1], -tangent[:, 0]], 1) / np.linalg.norm(tangent, axis=1)[:, None]
+    path = RibPath("rib_left_1", arc_r, arc_c, normals, np.full(len(phi), 2.5), np.ones(len(phi)),
+                   np.ones(len(phi), bool))
+    out = _with_anterior(path, features, (arc_r[-1], arc_c[-1]), True, SPACING, MIDLINE, sign, options)
+    assert "anterior_from" in out.meta
+    kept = np.round(np.stack([out.rows[out.keep], out.cols[out.keep]], 1)).astype(int)
+    reached = np.zeros(SHAPE, bool)
+    reached[kept[:, 0], kept[:, 1]] = True
+    assert (np.abs(sign * (out.cols[out.keep] - arc_c[-1])) >= 15).any()  # 30 mm medially of the arc
+    assert ndimage_dilate(reached, 3)[front].mean() > 0.7
+
+
+def ndimage_dilate(mask, iterations):
+    from scipy import ndimage
+
+    return ndimage.binary_dilation(mask, iterations=iterations)

@@ -23,7 +23,11 @@ around its lateral arc by its two nearly parallel edges:
    on the lateral arc, and without this the path runs on down the chest wall (the lung's edge
    and the overlapping arcs of the ribs below) instead of turning into the anterior part.
    Steps are limited in slope and penalised by it. A seed well inside the lung
-   (on the posterior part) gets centres tried down to two rib levels below it.
+   (on the posterior part) gets centres tried down to two rib levels below it; not a seed on
+   rib 1 (``arc_seed_ribs``): in PA rib 1 is all arc (its posterior part lies above the lung
+   apex, behind the clavicle), and the lung widens fast below the apex, so a click on its arc
+   lies well inside the lung's width, and taken for a posterior seed the path ran on out along
+   rib 2's arc.
 3. **Ribs of one side together** (``joint_fit``): the ribs of a side are an ordered family.
    Every rib's polar problem gives one best path per medial-end radius; the paths of all the
    side's ribs are chosen together by dynamic programming over the ribs in order, so that
@@ -48,7 +52,8 @@ around its lateral arc by its two nearly parallel edges:
    ``lower_rib_min_angle_deg``), each step scoring its edge-pair response less ``anterior_bias`` of
    the posterior part's median per mm (so it ends where the rib fades) and a cost of turning. It
    leaves the arc at the node that maximises the arc's score down to it plus the branch's, between
-   ``junction_above_seed_mm`` above the seed and ``junction_below_seed`` x reach below it; the
+   ``junction_above_seed_mm`` above the seed and ``junction_below_seed`` x reach below it (or at the
+   lateral-most point itself, where the followed path ends there, as rib 1's does); the
    polar path below is dropped. A side's ribs get theirs bottom up, and the other ribs' masks do not
    count as evidence (an anterior part crosses the posterior parts of the ribs below, it does not
    run along them).
@@ -104,7 +109,8 @@ class RibSegmentationOptions:
     max_anterior_drop: float = 0.5  # and at most this far below the lateral arc, in units of lateral reach
     height_smoothing: int = 7  # median window (path steps) of the half-height along the rib
     recentre: bool = False  # a second pass about the lateral arc found by the first
-    lateral_arc_share: float = 0.65  # a seed this far out toward the lung's side (at its row) is on the arc
+    lateral_arc_share: float = 0.75  # a seed this far out toward the lung's side (at its row) is on the arc
+    arc_seed_ribs: int = 1  # a seed on ribs 1..this is on the arc whatever its share (rib 1: all arc in PA)
     posterior_search_levels: float = 2.0  # how far below a posterior seed the lateral arc is sought
     use_posterior_bands: bool = True  # with a lung mask, also pass through the rib's numbered posterior band
     band_score_loss: float = 0.15  # unless that lowers the path's score by more than this share
@@ -387,8 +393,8 @@ def _solve_rib(features, spacing_mm, key, seed, midline, centre_row, options, la
 
 def _seed_candidate(features, spacing_mm, key, seed, midline, lung_mask, options, band_point=None) -> _RibCandidate:
     """The polar problem of one seed. A seed near the lung's side (``lateral_arc_share`` of the
-    way from the midline to the lung's side on its row) is on the lateral arc: the
-    centre is at its height. A seed further in is on the posterior part, above the arc: centres
+    way from the midline to the lung's side on its row), or on rib 1 (``arc_seed_ribs``), is on the
+    lateral arc: the centre is at its height. A seed further in is on the posterior part, above the arc: centres
     down to ``posterior_search_levels`` rib levels lower are tried and the best path kept."""
     variants = _seed_variants(features, spacing_mm, key, seed, midline, lung_mask, options, band_point)
     return max(variants, key=lambda variant: float(np.max(variant[0].start_value)) - variant[1])[0]
@@ -411,7 +417,7 @@ def _seed_variants(features, spacing_mm, key, seed, midline, lung_mask, options,
         return [(_solve_rib(features, spacing_mm, key, seed, midline, seed[0], options), 0.0)]
     edge_reach = (cols.max() - midline) if sign > 0 else (midline - cols.min())
     lateral_reach = (all_cols.max() - midline) if sign > 0 else (midline - all_cols.min())
-    if abs(seed[1] - midline) >= options.lateral_arc_share * edge_reach:
+    if key[1] <= options.arc_seed_ribs or abs(seed[1] - midline) >= options.lateral_arc_share * edge_reach:
         alone = _solve_rib(features, spacing_mm, key, seed, midline, seed[0], options)
         if band_point is None or band_point[0] >= seed[0]:
             return [(alone, 0.0)]
