@@ -260,3 +260,84 @@ def ndimage_dilate(mask, iterations):
     from scipy import ndimage
 
     return ndimage.binary_dilation(mask, iterations=iterations)
+
+
+
+def thin_rib_pa(half_mm, numbers=(3, 4, 5), spacing=1.0):
+    """The phantom's left ribs ``numbers`` at ``spacing`` mm, each a band of ``half_mm`` half-thickness
+    (mm) about its centreline; returns (image, truth masks, lung, seeds, centrelines px)."""
+    scale = SPACING / spacing
+    shape = (int(SHAPE[0] * scale), int(SHAPE[1] * scale))
+    rows, cols = np.mgrid[0:shape[0], 0:shape[1]].astype(float)
+    midline = MIDLINE * scale
+    lung = np.zeros(shape, bool)
+    for sign in (1, -1):
+        lung |= (((rows - 75 * scale) / (55 * scale)) ** 2
+                 + ((cols - midline - sign * 40 * scale) / (30 * scale)) ** 2 <= 1)
+    image = np.where(lung, 0.25, 0.55)
+    image[np.abs(cols - midline) < 8 * scale] = 0.8  # spine
+    truth, seeds, lines = {}, {}, {}
+    for number in numbers:
+        r, c = (v * scale for v in rib_arc(number, "left"))
+        inside = np.zeros(shape, bool)
+        for rr, cc in zip(r[::2], c[::2]):
+            inside |= (rows - rr) ** 2 + (cols - cc) ** 2 <= (half_mm / spacing) ** 2
+        name = f"rib_left_{number}"
+        truth[name], lines[name] = inside, (r, c)
+        image = image + 0.25 * inside
+        i = int(np.argmax(c))
+        seeds[f"L{number}"] = (float(r[i]), float(c[i]))
+    image = image + np.random.default_rng(3).normal(0, 0.01, shape)
+    return image.astype(np.float32), truth, lung, seeds, lines
+
+
+def centreline_path(name, rows, cols, half_px):
+    """A ``RibPath`` on a rib's true centreline with a constant half-height (px)."""
+    from XrayRibLungReconLib.rib_segmentation import RibPath
+
+    tangent = np.stack([np.gradient(rows), np.gradient(cols)], 1)
+    tangent /= np.linalg.norm(tangent, axis=1, keepdims=True)
+    normals = np.stack([-tangent[:, 1], tangent[:, 0]], 1)
+    n = len(rows)
+    return RibPath(name, rows, cols, normals, np.full(n, float(half_px)), np.ones(n), np.ones(n, bool))
+
+
+@pytest.mark.parametrize("half_mm", [2.5, 3.5, 4.5])
+def test_the_lateral_arc_gets_the_rib_thickness_measured_in_the_image(half_mm):
+    """On a path along the rib's centre, the arc's half-height is measured from the image, so Sr (half
+    the run inward from the mask's lateral-most pixel, ``measure_rib``) is within 10 % of the true
+    mask's; the bound alone (``edge_on_max_half_mm`` 5 mm on a coarse 5.5 mm half-height) is not."""
+    from XrayRibLungReconLib.rib_segmentation import (
+        RibSegmentationOptions,
+        _fill,
+        edge_features,
+        fill_half_heights,
+        fit_lateral_arc,
+    )
+    from XrayRibLungReconLib.ribs import measure_rib
+
+    image, truth, _, _, lines = thin_rib_pa(half_mm, numbers=(4,))
+    name = "rib_left_4"
+    options = RibSegmentationOptions()
+    features = edge_features(image, 1.0, options)
+    midline = MIDLINE * SPACING
+    expected = measure_rib(truth[name], name, 1.0).bone_radius_px
+    path = fit_lateral_arc(centreline_path(name, *lines[name], 5.5), features, 1.0, midline, options)
+    ours = measure_rib(_fill(path, image.shape), name, 1.0).bone_radius_px
+    assert abs(ours - expected) <= 0.1 * expected, (ours, expected)
+    bound = centreline_path(name, *lines[name], 5.5)
+    bound.half_heights_px = fill_half_heights(bound, 1.0, options)
+    if half_mm < 4:  # the bound alone misses a thin rib
+        assert measure_rib(_fill(bound, image.shape), name, 1.0).bone_radius_px > 1.2 * expected
+
+
+def test_thin_ribs_get_thin_masks_on_the_arc():
+    """From lateral-arc clicks on 2.5 mm half-thick ribs, the masks' median Sr error is within 10 %
+    (with the arc's half-height at least 4 mm, the coarse smallest, it is over 50 %)."""
+    from XrayRibLungReconLib.ribs import measure_rib
+
+    image, truth, lung, seeds, _ = thin_rib_pa(2.5)
+    masks = segment_ribs(image, 1.0, seeds, lung_mask=lung)
+    errors = [abs(measure_rib(masks[n], n, 1.0).bone_radius_px / measure_rib(t, n, 1.0).bone_radius_px - 1)
+              for n, t in truth.items()]
+    assert np.median(errors) <= 0.1, errors

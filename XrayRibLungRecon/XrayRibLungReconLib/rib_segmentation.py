@@ -60,8 +60,12 @@ around its lateral arc by its two nearly parallel edges:
 6. **Extent and fill**: the rib is kept lateral of ``medial_gap_mm``. Along the path the rib's
    half-height is the ``h`` with the best response (median smoothed), at least ``flat_min_half_mm``
    where the path runs within ``flat_within_deg`` of the horizontal (the ray sees the rib's flat
-   side) and at most ``edge_on_max_half_mm`` where steeper (the lateral arc, seen edge on); the mask
-   is filled between the two edges (quadrilaterals between consecutive path steps).
+   side) and at most ``edge_on_max_half_mm`` where steeper (the lateral arc, seen edge on). On the
+   arc (``arc_width_search``) the half-height is measured from the image instead: the edge pair along
+   the normals with the best mean response over the steep nodes within ``arc_window_mm`` of the
+   lateral-most point, its half-height from a fine set (``arc_search_half_mm``), its centre up to
+   ``arc_offset_mm`` off the path; this is the width ``Sr`` measures. The mask is filled between the
+   two edges (quadrilaterals between consecutive path steps).
 
 Lengths are in mm and converted with the pixel spacing, so results do not depend on
 the resolution. ``propose_rib_seeds`` proposes seeds from the image (the user corrects
@@ -133,6 +137,11 @@ class RibSegmentationOptions:
     edge_on_max_half_mm: float = 5.0  # steeper (the lateral arc, seen edge on), at most this
     junction_below_seed: float = 0.45  # the branch leaves the arc at most this x lateral reach below the seed
     junction_above_seed_mm: float = 12.0  # and at most this far above it (a jittered click on a rib 8-15 mm tall)
+    arc_width_search: bool = True  # the lateral arc's half-height measured from the image (fine search)
+    arc_search_half_mm: tuple = (2.0, 8.0, 0.25)  # half-heights tried there: from, to, step
+    arc_window_mm: float = 12.0  # over the steep nodes this close (rows) to the lateral-most point
+    arc_offset_mm: float = 3.0  # the rib's centre there may lie this far off the path (0: centred on it)
+    arc_min_half_mm: float = 2.0  # the arc's measured half-height: at least this, at most edge_on_max_half_mm
 
 
 @dataclass
@@ -816,6 +825,62 @@ def fill_half_heights(path: RibPath, spacing_mm: float, options) -> np.ndarray:
                     np.minimum(path.half_heights_px, options.edge_on_max_half_mm / spacing_mm))
 
 
+def arc_edge_pair_px(path: RibPath, features, spacing_mm: float, midline: float, options):
+    """The rib's half-height (px) on its lateral arc, measured from the image, and the offset (px, along
+    the normals) of its centre from the path there: over the steep kept nodes (beyond ``flat_within_deg``)
+    within ``arc_window_mm`` rows of the lateral-most point, the edge pair (half-height from the fine
+    set ``arc_search_half_mm``, centre up to ``arc_offset_mm`` off the path) with the best mean
+    response; the half-height clipped to ``arc_min_half_mm``-``edge_on_max_half_mm`` (a rib's
+    thickness, edge on). ``None`` if there is no such node or no edge pair."""
+    sign = 1 if path.name.startswith("rib_left") else -1
+    lateral = _lateral_index(path, midline, sign)
+    steep = np.abs(path.normals[:, 0]) < np.cos(np.deg2rad(options.flat_within_deg))
+    near = steep & path.keep & (np.abs(path.rows - path.rows[lateral]) <= options.arc_window_mm / spacing_mm)
+    if not near.any():
+        return None
+    start, stop, step = (v / spacing_mm for v in options.arc_search_half_mm)
+    halves = np.arange(start, stop + 0.5 * step, step)
+    best = _pooled_edge_pair(features, path.rows[near], path.cols[near], path.normals[near], halves,
+                             options.arc_offset_mm / spacing_mm, step)
+    if best is None:
+        return None
+    low, high = options.arc_min_half_mm / spacing_mm, options.edge_on_max_half_mm / spacing_mm
+    return float(np.clip(best[0], low, high)), best[1]
+
+
+def _pooled_edge_pair(features, rows, cols, normals, halves, max_offset_px, step):
+    """(half-height, centre offset) px of the edge pair (rising edge at ``c - h``, falling at ``c + h``
+    along the normals) with the best mean response over the nodes, ``c`` up to ``max_offset_px`` off
+    the path (a path a few mm off the rib's centre is otherwise matched by a wider pair centred on it);
+    ``None`` if no pair has a positive response."""
+    offsets = np.arange(-halves[-1] - max_offset_px, halves[-1] + max_offset_px + 0.5 * step, step)
+    across = np.array([normals[:, 0] * _sample(features["grad_row"], rows + t * normals[:, 0], cols + t * normals[:, 1])
+                       + normals[:, 1] * _sample(features["grad_col"], rows + t * normals[:, 0],
+                                                 cols + t * normals[:, 1]) for t in offsets])  # (T, nodes)
+    best, found = 0.0, None
+    for h in halves:
+        for centre in np.arange(-max_offset_px, max_offset_px + 0.5 * step, step):
+            i, k = int(round((centre - h - offsets[0]) / step)), int(round((centre + h - offsets[0]) / step))
+            value = float(np.mean(np.minimum(across[i], -across[k])))
+            if value > best:
+                best, found = value, (float(h), float(centre))
+    return found
+
+
+def fit_lateral_arc(path: RibPath, features, spacing_mm: float, midline: float, options) -> RibPath:
+    """Sets the path's fill half-heights (``fill_half_heights``), the steep nodes (the lateral arc) given
+    the half-height measured there (``arc_edge_pair_px``: the rib's thickness edge on, what ``Sr`` measures)
+    instead of the bound ``edge_on_max_half_mm``. The nodes stay where they are (moving them onto the centre
+    found cost Dice on the reference CT). Changes and returns ``path``."""
+    halves = fill_half_heights(path, spacing_mm, options)
+    measured = arc_edge_pair_px(path, features, spacing_mm, midline, options) if options.arc_width_search else None
+    if measured is not None:
+        steep = np.abs(path.normals[:, 0]) < np.cos(np.deg2rad(options.flat_within_deg))
+        halves = np.where(steep, measured[0], halves)
+    path.half_heights_px = halves
+    return path
+
+
 def _fill(path: RibPath, shape) -> np.ndarray:
     """The mask between the rib's two edges (quadrilaterals between consecutive kept steps)."""
     from skimage import draw
@@ -939,7 +1004,7 @@ def segment_rib_paths(pa, spacing_mm, seeds, lung_mask=None, options=None, progr
             paths.update(track_side(features, spacing, side_seeds, midline, options, lung, bands))
     report(0.95, "filling the ribs")
     for path in paths.values():
-        path.half_heights_px = fill_half_heights(path, spacing, options)
+        fit_lateral_arc(path, features, spacing, midline, options)
     masks = {name: _fill(path, pa.shape) for name, path in paths.items()}
     report(1.0, "ribs done")
     return masks, paths, midline
