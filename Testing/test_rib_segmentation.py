@@ -341,3 +341,28 @@ def test_thin_ribs_get_thin_masks_on_the_arc():
     errors = [abs(measure_rib(masks[n], n, 1.0).bone_radius_px / measure_rib(t, n, 1.0).bone_radius_px - 1)
               for n, t in truth.items()]
     assert np.median(errors) <= 0.1, errors
+
+
+def test_a_sharply_turning_path_leaves_no_notch_at_its_turn():
+    """Rib 1 turns sharply at its lateral-most point (the anterior part leaves there): the mask is the
+    band of the half-height about the path (round joins), so Sr there is within 10 % of the true band's;
+    quads alone leave a notch on the outer side of the turn and Sr came out short."""
+    from XrayRibLungReconLib.rib_segmentation import _fill
+    from XrayRibLungReconLib.ribs import measure_rib
+
+    shape, half = (120, 160), 8.0
+    down = np.linspace(0.0, 1.0, 30)
+    rows = np.concatenate([30 + 40 * down, 70 + 40 * down[1:]])  # 45 deg out and down, then 45 deg back in
+    cols = np.concatenate([40 + 40 * down, 80 - 40 * down[1:]])
+    path = centreline_path("rib_left_1", rows, cols, half)
+    path.normals = np.where(np.arange(len(rows))[:, None] < 30, [[-1.0, 1.0]], [[1.0, 1.0]]) / np.sqrt(2.0)
+    mask = _fill(path, shape)  # normals change at the turn, as where the anterior part leaves the arc
+    r, c = np.mgrid[: shape[0], : shape[1]]
+    band = np.zeros(shape, bool)
+    for rr, cc in zip(rows, cols):
+        band |= (r - rr) ** 2 + (c - cc) ** 2 <= half ** 2
+    corner = (r - 70) ** 2 + (c - 80) ** 2 <= (0.9 * half) ** 2
+    assert mask[corner].all()
+    expected = measure_rib(band, "rib_left_1", 1.0).bone_radius_px
+    ours = measure_rib(mask, "rib_left_1", 1.0).bone_radius_px
+    assert abs(ours - expected) <= 0.1 * expected, (ours, expected)

@@ -65,7 +65,7 @@ around its lateral arc by its two nearly parallel edges:
    the normals with the best mean response over the steep nodes within ``arc_window_mm`` of the
    lateral-most point, its half-height from a fine set (``arc_search_half_mm``), its centre up to
    ``arc_offset_mm`` off the path; this is the width ``Sr`` measures. The mask is filled between the
-   two edges (quadrilaterals between consecutive path steps).
+   two edges (quadrilaterals between consecutive path steps, round joins at the kept nodes).
 
 Lengths are in mm and converted with the pixel spacing, so results do not depend on
 the resolution. ``propose_rib_seeds`` proposes seeds from the image (the user corrects
@@ -882,7 +882,10 @@ def fit_lateral_arc(path: RibPath, features, spacing_mm: float, midline: float, 
 
 
 def _fill(path: RibPath, shape) -> np.ndarray:
-    """The mask between the rib's two edges (quadrilaterals between consecutive kept steps)."""
+    """The mask between the rib's two edges (quadrilaterals between consecutive kept steps), with round
+    joins (a disk of the half-height at every kept node between two kept steps): where the path turns
+    sharply (rib 1 at its lateral-most point, the anterior branch's junction) the quads alone leave a
+    notch on the outer side, and ``Sr``'s run there came out 20-40 % short."""
     from skimage import draw
 
     mask = np.zeros(shape, bool)
@@ -893,6 +896,10 @@ def _fill(path: RibPath, shape) -> np.ndarray:
             continue
         quad = np.array([upper[i], upper[i + 1], lower[i + 1], lower[i]])
         rr, cc = draw.polygon(quad[:, 0], quad[:, 1], shape)
+        mask[rr, cc] = True
+    joins = path.keep[1:-1] & path.keep[:-2] & path.keep[2:]  # kept nodes between two kept steps (no end caps)
+    for i in np.nonzero(joins)[0] + 1:  # round joins: where the path turns, no notch between its quads
+        rr, cc = draw.disk((path.rows[i], path.cols[i]), path.half_heights_px[i], shape=shape)
         mask[rr, cc] = True
     return mask
 
