@@ -646,6 +646,11 @@ def image_on_grid(image: np.ndarray, frame: ImageFrame, grid: WorkGrid, view: st
                                    cval=0.0)
 
 
+def mask_on_grid(mask: np.ndarray, frame: ImageFrame, grid: WorkGrid, view: str) -> np.ndarray:
+    """A bool PA or lateral image mask on the grid's (S, R) or (S, A) voxel centres (linear, at 0.5)."""
+    return image_on_grid(mask.astype(np.float32), frame, grid, view) >= 0.5
+
+
 def mask_to_mesh(mask: np.ndarray, grid: WorkGrid, smoothing_mm: float, level: float = 0.5) -> vtkPolyData:
     """Closed surface (RAS mm, outward) of a bool grid volume, Gaussian-smoothed by ``smoothing_mm``."""
     nonzero = np.nonzero(mask)
@@ -722,7 +727,7 @@ def support_fields(fields: dict[str, np.ndarray], convex: bool, extend_down: boo
 
 def _extrude_pa(region: np.ndarray, frame: ImageFrame, grid: WorkGrid) -> np.ndarray:
     """A PA region (px) sampled on the grid's (S, R) and extruded along A: bool grid volume."""
-    pa = image_on_grid(region.astype(np.float32), frame, grid, "pa") >= 0.5
+    pa = mask_on_grid(region, frame, grid, "pa")
     return np.array(np.broadcast_to(pa[:, :, None], grid.shape))
 
 
@@ -733,7 +738,7 @@ def _field_support(fields: dict[str, np.ndarray], frame: ImageFrame, grid: WorkG
     for side in SIDES:
         extruded = _extrude_pa(fields[side], frame, grid)
         if lateral_fields is not None:
-            extruded &= (image_on_grid(lateral_fields[side].astype(np.float32), frame, grid, "lat") >= 0.5)[:, None, :]
+            extruded &= mask_on_grid(lateral_fields[side], frame, grid, "lat")[:, None, :]
         out[side] = extruded
     return out
 
@@ -935,35 +940,39 @@ def medial_widening(region: np.ndarray, side: str, frame: ImageFrame, grid: Work
                     allowed_mm: np.ndarray) -> np.ndarray:
     """Bool grid volume: the cage voxels at most ``allowed_mm`` (grid volume, mm) medial of the PA region's (px)
     medial edge in their row."""
-    pa = image_on_grid(region.astype(np.float32), frame, grid, "pa") >= 0.5
+    pa = mask_on_grid(region, frame, grid, "pa")
     distance = medial_distance_mm(pa, side, grid.voxel_mm)
     return cage & (allowed_mm > 0) & (distance[:, :, None] <= allowed_mm)
 
 
 def anterior_medial_wedge(region: np.ndarray, side: str, frame: ImageFrame, grid: WorkGrid, cage: np.ndarray,
-                          reach_mm: float, fraction: float) -> np.ndarray:
+                          reach_mm: float, fraction: float, depths: np.ndarray | None = None) -> np.ndarray:
     """Bool grid volume: the PA region (px) widened medially by ``reach_mm`` at the front of the cage, the
-    widening shrinking linearly to 0 at ``fraction`` of the depth (a wedge in each axial slice)."""
-    allowed = reach_mm * np.clip(1.0 - depth_fraction(cage) / fraction, 0.0, 1.0)
+    widening shrinking linearly to 0 at ``fraction`` of the depth (a wedge in each axial slice). ``depths``:
+    ``depth_fraction(cage)`` when the caller has it already."""
+    depths = depth_fraction(cage) if depths is None else depths
+    allowed = reach_mm * np.clip(1.0 - depths / fraction, 0.0, 1.0)
     return medial_widening(region, side, frame, grid, cage, allowed)
 
 
 def medial_recess(region: np.ndarray, side: str, frame: ImageFrame, grid: WorkGrid, cage: np.ndarray,
-                  reach_mm: float, depth: tuple) -> np.ndarray:
+                  reach_mm: float, window: tuple, depths: np.ndarray | None = None) -> np.ndarray:
     """Bool grid volume: the PA region (px) widened medially by up to ``reach_mm`` between the depth fractions
-    ``depth`` (front, back), the widening rising linearly from 0 at both ends to ``reach_mm`` at the middle."""
-    front, back = depth
+    ``window`` (front, back), the widening rising linearly from 0 at both ends to ``reach_mm`` at the middle.
+    ``depths``: ``depth_fraction(cage)`` when the caller has it already."""
+    depths = depth_fraction(cage) if depths is None else depths
+    front, back = window
     middle, half = 0.5 * (front + back), 0.5 * (back - front)
-    allowed = reach_mm * np.clip(1.0 - np.abs(depth_fraction(cage) - middle) / half, 0.0, 1.0)
+    allowed = reach_mm * np.clip(1.0 - np.abs(depths - middle) / half, 0.0, 1.0)
     return medial_widening(region, side, frame, grid, cage, allowed)
 
 
 def _posterior_medial_band(region: np.ndarray, side: str, frame: ImageFrame, grid: WorkGrid, options: LungOptions,
-                           cage: np.ndarray, lateral_field: np.ndarray | None) -> np.ndarray:
+                           cage: np.ndarray, lateral_grid: np.ndarray | None) -> np.ndarray:
     """Bool grid volume: the PA region widened medially by ``posterior_medial_mm`` over the back half of
-    the cage depth (cut by the lateral field when given) -- the lung reaching behind the mediastinum to
-    the spine's side, hidden in the PA view."""
-    pa = image_on_grid(region.astype(np.float32), frame, grid, "pa") >= 0.5
+    the cage depth (cut by the lateral field, on the grid's (S, A), when given) -- the lung reaching behind the
+    mediastinum to the spine's side, hidden in the PA view."""
+    pa = mask_on_grid(region, frame, grid, "pa")
     steps = int(round(options.posterior_medial_mm / grid.voxel_mm))
     wide = pa.copy()
     for n in range(1, steps + 1):  # medial: smaller j for the left lung (at larger j), larger j for the right
@@ -972,8 +981,8 @@ def _posterior_medial_band(region: np.ndarray, side: str, frame: ImageFrame, gri
         else:
             wide[:, n:] |= pa[:, :-n]
     band = np.broadcast_to(wide[:, :, None], grid.shape) & ~anterior_part(cage, 0.5)
-    if lateral_field is not None:
-        band &= (image_on_grid(lateral_field.astype(np.float32), frame, grid, "lat") >= 0.5)[:, None, :]
+    if lateral_grid is not None:
+        band &= lateral_grid[:, None, :]
     return band
 
 
@@ -1014,31 +1023,28 @@ def lung_support_meshes(fields: dict[str, np.ndarray], hull: vtkPolyData, frame:
     if lateral is not None and options.pa_rays_below_dome:  # cut per lung after continuing down (else undone)
         lateral_down = lateral_fields_per_lung(continue_down(_largest_filled(lateral_lung_mask)), fields, frame,
                                                rotation_deg)
+    wedge_on = options.anterior_medial_mm > 0 and lateral_lung_mask is not None  # without one: measured +4 % volume
+    depths = depth_fraction(cage) if wedge_on or options.recess_medial_mm > 0 else None
     out = {}
     for side in SIDES:
         support = supports[side]
+        lateral_grid = None if lateral is None else mask_on_grid(lateral[side], frame, grid, "lat")
         if lateral_down is not None:
-            down = image_on_grid(lateral_down[side].astype(np.float32), frame, grid, "lat") >= 0.5
-            drawn = image_on_grid(fields[side].astype(np.float32), frame, grid, "pa") >= 0.5
-            support |= drawn[:, :, None] & down[:, None, :]
+            down = mask_on_grid(lateral_down[side], frame, grid, "lat")
+            support |= mask_on_grid(fields[side], frame, grid, "pa")[:, :, None] & down[:, None, :]
         if front is not None and side in options.heart_sides:
             hull_region = convex_hull_image(fields[side])
             notch = hull_region & ~medial_as_drawn(fields[side], hull_region, side)
             support &= ~(_extrude_pa(notch, frame, grid) & front)
-        if options.anterior_medial_mm > 0 and lateral_lung_mask is not None:  # without it: measured +4 % volume
-            wedge = anterior_medial_wedge(fields[side], side, frame, grid, cage, options.anterior_medial_mm,
-                                          options.anterior_medial_fraction)
-            wedge &= (image_on_grid(lateral[side].astype(np.float32), frame, grid, "lat") >= 0.5)[:, None, :]
-            support |= wedge
+        if wedge_on:
+            support |= anterior_medial_wedge(fields[side], side, frame, grid, cage, options.anterior_medial_mm,
+                                             options.anterior_medial_fraction, depths) & lateral_grid[:, None, :]
         if options.recess_medial_mm > 0 and side in options.recess_sides:
             recess = medial_recess(fields[side], side, frame, grid, cage, options.recess_medial_mm,
-                                   options.recess_depth)
-            if lateral is not None:
-                recess &= (image_on_grid(lateral[side].astype(np.float32), frame, grid, "lat") >= 0.5)[:, None, :]
-            support |= recess
+                                   options.recess_depth, depths)
+            support |= recess if lateral_grid is None else recess & lateral_grid[:, None, :]
         if options.posterior_medial_mm > 0 and side in options.posterior_medial_sides:
-            support |= _posterior_medial_band(regions[side], side, frame, grid, options, cage,
-                                              None if lateral is None else lateral[side])
+            support |= _posterior_medial_band(regions[side], side, frame, grid, options, cage, lateral_grid)
         lung = _largest_filled(support & cage)
         if not lung.any():
             raise GeometryError(f"no {side} lung inside the rib cage and the lung field: do they overlap?")
