@@ -29,6 +29,13 @@ def disk_mask(shape, centre, radius):
     return (rows - centre[0]) ** 2 + (cols - centre[1]) ** 2 <= radius**2
 
 
+def lateral_box(rows, cols):
+    """A lateral lung field: the box of lateral image ``rows`` x ``cols`` (px, half-open ranges)."""
+    lateral = np.zeros(FRAME.lateral_shape, bool)
+    lateral[rows[0]:rows[1], cols[0]:cols[1]] = True
+    return lateral
+
+
 def two_lung_mask():
     """PA mask: the patient's right lung on the image's left half, the left lung on the right half."""
     return disk_mask(FRAME.pa_shape, (50, 35), 15) | disk_mask(FRAME.pa_shape, (50, 85), 15)
@@ -192,8 +199,7 @@ def test_priors_carve_the_heart_in_front_and_reach_down_at_the_back():
     assert q[52, 72, 75]  # notch, back: lung behind the heart
     assert not p[74, 85, 75] and q[74, 85, 75]  # below the field (bottom row 69) at the back: the recess
     assert not q[74, 85, 25] and not q[81, 85, 75]  # not in front, not beyond 15 mm below the field
-    lateral = np.zeros(FRAME.lateral_shape, bool)
-    lateral[10:95, 5:95] = True  # a lateral field reaching low: the deeper margin applies
+    lateral = lateral_box((10, 95), (5, 95))  # a lateral field reaching low: the deeper margin applies
     deep = _mask_of(lungs3d.reconstruct_lungs(pa, cage_points(), FRAME, lateral_lung_mask=lateral), "left")
     assert deep[78, 85, 75] and not deep[86, 85, 75]  # 18 mm below the field yes, 34 mm no (25 mm margin)
     p, q = _mask_of(plain, "right"), _mask_of(priors, "right")
@@ -202,8 +208,7 @@ def test_priors_carve_the_heart_in_front_and_reach_down_at_the_back():
 
 
 def test_lateral_field_carves_the_support():
-    lateral = np.zeros(FRAME.lateral_shape, bool)
-    lateral[35:65, 20:60] = True  # A -120..-40 mm: half the cage depth
+    lateral = lateral_box((35, 65), (20, 60))  # A -120..-40 mm: half the cage depth
     full = lungs3d.reconstruct_lungs(two_lung_mask(), cage_points(), FRAME)
     carved = lungs3d.reconstruct_lungs(two_lung_mask(), cage_points(), FRAME, lateral_lung_mask=lateral)
     for side in lungs3d.SIDES:
@@ -258,8 +263,7 @@ def test_recess_widens_the_field_medially_at_mid_depth_only():
 
 
 def test_pa_field_rays_reach_below_the_lateral_fields_dome():
-    lateral = np.zeros(FRAME.lateral_shape, bool)
-    lateral[10:70, 10:90] = True
+    lateral = lateral_box((10, 70), (10, 90))
     lateral[40:70, 30:70] = False  # the dome's top seen from the side, at mid depth
     off = lungs3d.LungOptions(pa_rays_below_dome=False, anterior_medial_mm=0.0)
     on = lungs3d.LungOptions(anterior_medial_mm=0.0)
@@ -272,8 +276,7 @@ def test_pa_field_rays_reach_below_the_lateral_fields_dome():
 
 
 def test_anterior_wedge_needs_the_lateral_field():
-    lateral = np.zeros(FRAME.lateral_shape, bool)
-    lateral[10:90, 5:95] = True
+    lateral = lateral_box((10, 90), (5, 95))
     wedge = lungs3d.reconstruct_lungs(two_lung_mask(), cage_points(), FRAME, lateral_lung_mask=lateral)
     none = lungs3d.reconstruct_lungs(two_lung_mask(), cage_points(), FRAME, lateral_lung_mask=lateral,
                                      options=lungs3d.LungOptions(anterior_medial_mm=0.0))
@@ -283,8 +286,7 @@ def test_anterior_wedge_needs_the_lateral_field():
 
 
 def test_surface_level_below_a_half_moves_the_surface_outward():
-    lateral = np.zeros(FRAME.lateral_shape, bool)
-    lateral[10:90, 5:95] = True
+    lateral = lateral_box((10, 90), (5, 95))
     default = lungs3d.reconstruct_lungs(two_lung_mask(), cage_points(), FRAME, lateral_lung_mask=lateral)
     boundary = lungs3d.reconstruct_lungs(two_lung_mask(), cage_points(), FRAME, lateral_lung_mask=lateral,
                                          options=lungs3d.LungOptions(surface_level=0.5))
@@ -355,8 +357,7 @@ def test_lateral_borders_widen_the_extrusion_depth():
 # --- the patient's rotation (LungOptions.rotation) -------------------------------------------
 
 def _rotation_lateral():
-    lateral = np.zeros(FRAME.lateral_shape, bool)
-    lateral[20:80, 20:60] = True  # A -120..-40 mm; rows 35..65 also hold both PA fields
+    lateral = lateral_box((20, 80), (20, 60))  # A -120..-40 mm; rows 35..65 also hold both PA fields
     return lateral
 
 
