@@ -166,14 +166,12 @@ def print_table(results: dict, log=print) -> None:
 
 
 def main() -> None:
-    from XrayRibLungReconLib.reference_ct import fetch_reference_ct
-    from XrayRibLungReconLib.simulation import SimulationSettings, load_ct, simulate
+    from XrayRibLungReconLib.simulation import SimulationSettings, load_reference_ct, simulate
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="two settings only")
     args = parser.parse_args()
-    reference = fetch_reference_ct()
-    ct = load_ct(reference.ct_path, reference.labels_path, reference.label_names())
+    ct = load_reference_ct()
     rng = np.random.default_rng(0)
     everything = {}
     for spacing, rotation, noise in QUICK if args.quick else SWEEP:

@@ -17,8 +17,7 @@ import numpy as np
 
 from XrayRibLungReconLib.lateral_border_points import lateral_lung_field
 from XrayRibLungReconLib.lateral_lung_field import segment_lateral_lung_field
-from XrayRibLungReconLib.reference_ct import fetch_reference_ct
-from XrayRibLungReconLib.simulation import SimulationSettings, load_ct, simulate
+from XrayRibLungReconLib.simulation import SimulationSettings, load_reference_ct, simulate
 
 CASES = [(1.0, 0.0, 0.02), (1.4, 5.0, 0.02), (0.7, -5.0, 0.02), (1.4, -8.0, 0.03), (1.0, 8.0, 0.03),
          (0.7, 6.0, 0.03)]
@@ -56,8 +55,7 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="one case")
     parser.add_argument("--lungs3d", type=int, default=0, help="3D lung Dice on the first N cases")
     args = parser.parse_args()
-    reference = fetch_reference_ct()
-    ct = load_ct(reference.ct_path, reference.labels_path, reference.label_names())
+    ct = load_reference_ct()
     print(f"{'case':>18} {'ours+PA dice':>12} {'acc':>6} {'ours dice':>9} {'acc':>6} {'old dice':>8} {'acc':>6} "
           f"{'ours s':>7}", flush=True)
     rows, rows3d = [], []

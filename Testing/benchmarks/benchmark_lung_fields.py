@@ -33,8 +33,7 @@ import numpy as np
 from XrayRibLungReconLib import scores
 from XrayRibLungReconLib.lung_fields import segment_lung_fields
 from XrayRibLungReconLib.radiograph import PA, Radiograph, load_radiograph
-from XrayRibLungReconLib.reference_ct import fetch_reference_ct
-from XrayRibLungReconLib.simulation import SimulationSettings, load_ct, simulate
+from XrayRibLungReconLib.simulation import SimulationSettings, load_reference_ct, simulate
 
 PAPER_ACCURACY = {"initial": 0.9376, "paper_discretized": 0.9363, "paper_refined": 0.9428}
 SPACINGS = (0.35, 0.7, 1.4)
@@ -151,8 +150,7 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="three settings only")
     parser.add_argument("--exact", action="store_true", help="simulate every setting directly (slower)")
     args = parser.parse_args()
-    reference = fetch_reference_ct()
-    ct = load_ct(reference.ct_path, reference.labels_path, reference.label_names())
+    ct = load_reference_ct()
     settings_list = sorted(sweep(args.quick), key=lambda s: (s[0], s[1]))
     results, seconds, lowered, exports = {}, [], [], {}
     by = {"gamma": {}, "spacing mm": {}, "rotation deg": {}, "noise": {}}

@@ -49,11 +49,10 @@ from XrayRibLungReconLib import lungs3d
 from XrayRibLungReconLib.geometry import volume_index_to_ras
 from XrayRibLungReconLib.lateral_borders import lateral_borders
 from XrayRibLungReconLib.lung_fields import segment_lung_fields
-from XrayRibLungReconLib.reference_ct import fetch_reference_ct
 from XrayRibLungReconLib.rib_cage import reconstruct_rib_cage
 from XrayRibLungReconLib.ribs import measure_ribs
 from XrayRibLungReconLib.scores import volume_scores
-from XrayRibLungReconLib.simulation import SimulationSettings, load_ct, simulate
+from XrayRibLungReconLib.simulation import SimulationSettings, load_reference_ct, simulate
 
 CASES = [(1.0, 0.0, 0.0), (1.4, 5.0, 0.02), (0.7, -5.0, 0.0), (1.0, -8.0, 0.02)]  # the last not used for defaults
 QUICK = [(1.0, 0.0, 0.0)]
@@ -208,8 +207,7 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="one case")
     args = parser.parse_args()
     faulthandler.enable()  # VTK's Boolean filter can crash: say where
-    reference = fetch_reference_ct()
-    ct = load_ct(reference.ct_path, reference.labels_path, reference.label_names())
+    ct = load_reference_ct()
     options = lungs3d.LungOptions()
     print(f"defaults: method {options.method}, engine {options.engine}, reduction {options.reduction}, "
           f"subdivisions {options.subdivisions}, voxel {options.voxel_mm} mm, manifold3d "

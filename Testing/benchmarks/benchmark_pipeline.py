@@ -18,8 +18,7 @@ import time
 from pathlib import Path
 
 from XrayRibLungReconLib.radiograph import Radiograph, save_radiograph
-from XrayRibLungReconLib.reference_ct import fetch_reference_ct
-from XrayRibLungReconLib.simulation import SimulationSettings, load_ct, simulate, write_simulation
+from XrayRibLungReconLib.simulation import SimulationSettings, load_reference_ct, simulate, write_simulation
 
 CASES = (("512 px", 1), ("2048 px", 4))  # (name, upsampling factor of the 0.7 mm pair)
 
@@ -48,9 +47,7 @@ def run_case(folder: Path, out: Path) -> dict:
 
 
 def main() -> None:
-    reference = fetch_reference_ct()
-    simulation = simulate(load_ct(reference.ct_path, reference.labels_path, reference.label_names()),
-                          SimulationSettings(spacing_mm=0.7))
+    simulation = simulate(load_reference_ct(), SimulationSettings(spacing_mm=0.7))
     with tempfile.TemporaryDirectory() as tmp:
         base = Path(tmp) / "base"
         write_simulation(simulation, base)

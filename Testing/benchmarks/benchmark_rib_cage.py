@@ -28,7 +28,6 @@ from scipy.spatial import cKDTree
 
 from XrayRibLungReconLib.errors import GeometryError
 from XrayRibLungReconLib.lateral_borders import lateral_borders
-from XrayRibLungReconLib.reference_ct import fetch_reference_ct
 from XrayRibLungReconLib.rib_cage import RibCageOptions, pa_dice, reconstruct_rib_cage, rib_label
 from XrayRibLungReconLib.ribs import measure_ribs, parse_rib_name
 from XrayRibLungReconLib.scores import (
@@ -37,7 +36,7 @@ from XrayRibLungReconLib.scores import (
     mesh_surface_points,
     surface_distance_scores,
 )
-from XrayRibLungReconLib.simulation import SimulationSettings, load_ct, simulate
+from XrayRibLungReconLib.simulation import SimulationSettings, load_reference_ct, simulate
 
 SWEEP = [(0.7, 0.0, 0.0), (1.0, 0.0, 0.0), (1.4, 0.0, 0.0), (1.0, 5.0, 0.0), (1.0, -5.0, 0.0), (1.4, -5.0, 0.02)]
 QUICK = [(1.0, 0.0, 0.0), (1.4, 5.0, 0.02)]
@@ -170,8 +169,7 @@ def main() -> None:
     parser.add_argument("--no-e2e", action="store_true", help="skip the end-to-end runs from rib segmentation")
     parser.add_argument("--per-rib", action="store_true", help="per-rib table for every setting, not only the first")
     args = parser.parse_args()
-    reference = fetch_reference_ct(log=lambda message: None)
-    ct = load_ct(reference.ct_path, reference.labels_path, reference.label_names())
+    ct = load_reference_ct(log=lambda message: None)
     options = variants()
     totals = {name: [] for name in options}
     totals["end to end (default)"] = []

@@ -34,10 +34,9 @@ from XrayRibLungReconLib.errors import XrayReconError
 from XrayRibLungReconLib.lateral_border_points import propose_lateral_points
 from XrayRibLungReconLib.lateral_borders import lateral_borders
 from XrayRibLungReconLib.lung_fields import segment_lung_fields
-from XrayRibLungReconLib.reference_ct import fetch_reference_ct
 from XrayRibLungReconLib.rib_segmentation import propose_rib_seeds, segment_ribs
 from XrayRibLungReconLib.ribs import measure_ribs, parse_rib_name
-from XrayRibLungReconLib.simulation import SimulationSettings, load_ct, simulate
+from XrayRibLungReconLib.simulation import SimulationSettings, load_reference_ct, simulate
 
 SWEEP = [(0.7, 0.0, 0.0), (1.0, 0.0, 0.0), (1.4, 0.0, 0.0), (1.0, 8.0, 0.02), (1.0, -8.0, 0.03), (0.7, 8.0, 0.03)]
 QUICK = [(1.0, 0.0, 0.0), (1.4, -8.0, 0.03)]
@@ -117,8 +116,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="two settings only")
     args = parser.parse_args()
-    reference = fetch_reference_ct()
-    ct = load_ct(reference.ct_path, reference.labels_path, reference.label_names())
+    ct = load_reference_ct()
     rng = np.random.default_rng(0)
     totals, per_rib = {}, {}
     for spacing, rotation, noise in QUICK if args.quick else SWEEP:

@@ -13,8 +13,7 @@ import argparse
 import numpy as np
 from scipy import ndimage
 
-from XrayRibLungReconLib.reference_ct import fetch_reference_ct
-from XrayRibLungReconLib.simulation import SimulationSettings, load_ct, simulate
+from XrayRibLungReconLib.simulation import SimulationSettings, load_reference_ct, simulate
 from XrayRibLungReconLib.view_alignment import estimate_view_alignment
 
 SWEEP = [(s, r, n, p) for s in (0.7, 1.4) for r in (0.0, -8.0, 8.0) for n, p in ((0.0, 0.0), (0.03, 0.0), (0.0, 2e4))]
@@ -33,8 +32,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="two settings only")
     args = parser.parse_args()
-    reference = fetch_reference_ct()
-    ct = load_ct(reference.ct_path, reference.labels_path, reference.label_names())
+    ct = load_reference_ct()
     print(f"{'spacing':>7} {'rot':>5} {'noise':>5} {'photons':>8} {'offset':>7} {'scale':>6} | {'off err mm':>10} "
           f"{'scale err':>9} {'corr':>7} {'trusted':>7} {'applied':>7}")
     offset_errors, scale_errors, false_corrections, untrusted, cases = [], [], 0, 0, 0

@@ -321,12 +321,10 @@ def main() -> None:
     if args.child:
         child(args)
         return
-    from XrayRibLungReconLib.reference_ct import fetch_reference_ct
-    from XrayRibLungReconLib.simulation import load_ct
+    from XrayRibLungReconLib.simulation import load_reference_ct
     from XrayRibLungReconLib.volume_recon import DEFAULT_METHOD, METHODS
 
-    reference = fetch_reference_ct(log=lambda message: None)
-    ct = load_ct(reference.ct_path, reference.labels_path, reference.label_names())
+    ct = load_reference_ct(log=lambda message: None)
     methods = [args.method] if args.method else list(METHODS)
     rows, sim_512, mesh_512 = [], None, None
     for spacing, rotation, noise in QUICK if args.quick else SWEEP:

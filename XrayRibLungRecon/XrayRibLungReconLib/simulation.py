@@ -174,6 +174,15 @@ def body_mask(hu: np.ndarray) -> np.ndarray:
     return body
 
 
+def load_reference_ct(log=print) -> CTVolume:
+    """The reference CT of method.md section 7 with its labels (fetched once, then from the cache;
+    ``reference_ct.fetch_reference_ct``), loaded by ``load_ct``."""
+    from .reference_ct import fetch_reference_ct
+
+    reference = fetch_reference_ct(log=log)
+    return load_ct(reference.ct_path, reference.labels_path, reference.label_names())
+
+
 def remove_contrast_medium(hu: np.ndarray, labels: np.ndarray, ct: CTVolume) -> np.ndarray:
     """Undo intravenous contrast: enhanced blood in labelled heart and vessels, and any
     soft tissue brighter than ``CONTRAST_HU`` outside labelled bone, becomes ``BLOOD_HU``;
