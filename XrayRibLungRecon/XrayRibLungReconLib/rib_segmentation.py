@@ -266,9 +266,14 @@ class _PolarProblem:
         return (self.centre[0] + radius * np.sin(phi), self.centre[1] + self.side_sign * radius * np.cos(phi))
 
 
+def _side_sign(side: str) -> int:
+    """+1 for the patient's left (the image's right, columns growing outward), -1 for the right."""
+    return 1 if side == "left" else -1
+
+
 def _polar_problem(features, spacing_mm, centre, side, max_radius_px, options) -> _PolarProblem:
     """Nodes about ``centre`` (row, col) and the edge-pair response of every step between them."""
-    sign = 1 if side == "left" else -1
+    sign = _side_sign(side)
     step = np.deg2rad(options.angle_step_deg)
     phis = np.arange(-np.pi / 2, np.pi / 2 + 1e-9, step)
     dr = options.radial_step_mm / spacing_mm
@@ -369,7 +374,7 @@ class _RibCandidate:
 def _solve_rib(features, spacing_mm, key, seed, midline, centre_row, options, lateral_reach_px=None,
                band_point=None) -> _RibCandidate:
     side = key[0]
-    sign = 1 if side == "left" else -1
+    sign = _side_sign(side)
     # the polar centre sits on the rib's medial end column: medial of it the spine hides the rib
     offset = min(options.medial_gap_mm / spacing_mm, 0.5 * abs(seed[1] - midline))
     centre = (float(centre_row), float(midline + sign * offset))
@@ -414,7 +419,7 @@ def _seed_variants(features, spacing_mm, key, seed, midline, lung_mask, options,
     units), for the joint fit to choose among: a lateral-arc seed with a numbered band gives the path
     through the band and the free one, handicapped by ``band_score_loss`` of its best score (so
     alone the band wins unless it costs more); a posterior seed gives every centre tried."""
-    sign = 1 if key[0] == "left" else -1
+    sign = _side_sign(key[0])
     if lung_mask is None:
         return [(_solve_rib(features, spacing_mm, key, seed, midline, seed[0], options), 0.0)]
     half = lung_mask & ((np.arange(lung_mask.shape[1])[None, :] - midline) * sign > 0)
@@ -609,6 +614,12 @@ def _joint_medial_ends(variants: list[list[tuple[_RibCandidate, float]]], spacin
 
 # --- the anterior part ---------------------------------------------------------------------------
 
+def _along_normal(features, rows, cols, normal_row, normal_col) -> np.ndarray:
+    """The image gradient at points ``(rows, cols)`` (px) projected on their unit normals."""
+    return (normal_row * _sample(features["grad_row"], rows, cols)
+            + normal_col * _sample(features["grad_col"], rows, cols))
+
+
 def _edge_pair(features, rows, cols, normal_row, normal_col, half_heights_px):
     """Edge-pair response (the weaker of the rising edge at ``p - h n`` and the falling one at
     ``p + h n``) at points ``(rows, cols)`` with unit normals, best over ``half_heights_px``;
@@ -616,12 +627,8 @@ def _edge_pair(features, rows, cols, normal_row, normal_col, half_heights_px):
     response = np.full(np.shape(rows), -np.inf)
     half = np.zeros(np.shape(rows))
     for h in half_heights_px:
-        rin, cin = rows - h * normal_row, cols - h * normal_col
-        rout, cout = rows + h * normal_row, cols + h * normal_col
-        rising = normal_row * _sample(features["grad_row"], rin, cin) + normal_col * _sample(features["grad_col"],
-                                                                                              rin, cin)
-        falling = normal_row * _sample(features["grad_row"], rout, cout) + normal_col * _sample(
-            features["grad_col"], rout, cout)
+        rising = _along_normal(features, rows - h * normal_row, cols - h * normal_col, normal_row, normal_col)
+        falling = _along_normal(features, rows + h * normal_row, cols + h * normal_col, normal_row, normal_col)
         pair = np.minimum(rising, -falling)
         better = pair > response
         response[better], half[better] = pair[better], h
@@ -773,13 +780,11 @@ def _with_anterior(path: RibPath, features, seed, on_arc, spacing_mm, midline, s
         total = along[offset] + sweep.value[m, j].max()
         if total > best:
             best, best_i, best_node = total, i, (m, j)
-    if best_node is None:  # no branch: the rib ends on its arc
-        rows, cols, normals, halves, responses = (np.zeros((0,) + shape) for shape in ((), (), (2,), (), ()))
-    else:
-        rows, cols, normals, halves, responses = _sweep_path(sweep, *best_node)
-    if len(rows) < 2:
+    branch = None if best_node is None else _sweep_path(sweep, *best_node)
+    if branch is None or len(branch[0]) < 2:  # no branch: the rib ends on its arc
         path.keep[best_i + 1:] = False
         return path
+    rows, cols, normals, halves, responses = branch
     keep = np.concatenate([path.keep[: best_i + 1], np.ones(len(rows) - 1, bool)])
     window = max(1, int(options.height_smoothing) | 1)
     halves = ndimage.median_filter(halves, size=window, mode="nearest")
@@ -832,7 +837,7 @@ def arc_edge_pair_px(path: RibPath, features, spacing_mm: float, midline: float,
     set ``arc_search_half_mm``, centre up to ``arc_offset_mm`` off the path) with the best mean
     response; the half-height clipped to ``arc_min_half_mm``-``edge_on_max_half_mm`` (a rib's
     thickness, edge on). ``None`` if there is no such node or no edge pair."""
-    sign = 1 if path.name.startswith("rib_left") else -1
+    sign = _side_sign(path.name.split("_")[1])
     lateral = _lateral_index(path, midline, sign)
     steep = np.abs(path.normals[:, 0]) < np.cos(np.deg2rad(options.flat_within_deg))
     near = steep & path.keep & (np.abs(path.rows - path.rows[lateral]) <= options.arc_window_mm / spacing_mm)
@@ -854,9 +859,8 @@ def _pooled_edge_pair(features, rows, cols, normals, halves, max_offset_px, step
     the path (a path a few mm off the rib's centre is otherwise matched by a wider pair centred on it);
     ``None`` if no pair has a positive response."""
     offsets = np.arange(-halves[-1] - max_offset_px, halves[-1] + max_offset_px + 0.5 * step, step)
-    across = np.array([normals[:, 0] * _sample(features["grad_row"], rows + t * normals[:, 0], cols + t * normals[:, 1])
-                       + normals[:, 1] * _sample(features["grad_col"], rows + t * normals[:, 0],
-                                                 cols + t * normals[:, 1]) for t in offsets])  # (T, nodes)
+    across = np.array([_along_normal(features, rows + t * normals[:, 0], cols + t * normals[:, 1], normals[:, 0],
+                                     normals[:, 1]) for t in offsets])  # (T, nodes)
     best, found = 0.0, None
     for h in halves:
         for centre in np.arange(-max_offset_px, max_offset_px + 0.5 * step, step):
@@ -904,7 +908,7 @@ def _fill(path: RibPath, shape) -> np.ndarray:
     return mask
 
 
-def _finish(candidate: _RibCandidate, start_j: int, spacing_mm, midline, options, features=None) -> RibPath:
+def _finish(candidate: _RibCandidate, start_j: int, spacing_mm, midline, options) -> RibPath:
     path = _trace(candidate.problem, candidate.nxt, candidate.nxt_phase, start_j)
     side, number = candidate.key
     path.name = f"rib_{side}_{number}"
@@ -933,7 +937,7 @@ def track_side(features, spacing_mm, seeds: dict, midline: float, options, lung_
         chosen = pick(candidates, spacing_mm, options)
     paths = {}
     for candidate, start_j in zip(candidates, chosen):
-        path = _finish(candidate, start_j, spacing_mm, midline, options, features)
+        path = _finish(candidate, start_j, spacing_mm, midline, options)
         if options.recentre:
             lateral_row = float(path.rows[_lateral_index(path, midline, candidate.problem.side_sign)])
             again = _solve_rib(features, spacing_mm, candidate.key, candidate.seed, midline, lateral_row, options)
@@ -943,7 +947,7 @@ def track_side(features, spacing_mm, seeds: dict, midline: float, options, lung_
             values = np.where(window & np.isfinite(again.start_value), again.start_value, -np.inf)
             start_j = int(np.argmax(values)) if np.isfinite(values).any() else int(target)
             if np.isfinite(again.start_value[start_j]):
-                path = _finish(again, start_j, spacing_mm, midline, options, features)
+                path = _finish(again, start_j, spacing_mm, midline, options)
         paths[path.name] = path
     if options.anterior_branch:
         _add_anterior_parts(paths, features, spacing_mm, {c.key: (c.seed, c.on_arc) for c in candidates}, midline,
@@ -964,7 +968,7 @@ def _add_anterior_parts(paths: dict, features, spacing_mm, seeds: dict, midline,
         for other, mask in masks.items():
             if other != name:
                 occupied |= mask
-        sign = 1 if key[0] == "left" else -1
+        sign = _side_sign(key[0])
         paths[name] = _with_anterior(paths[name], features, *seeds[key], spacing_mm, midline, sign, options,
                                      occupied if options.anterior_occupied else None)
         masks[name] = _fill(paths[name], shape)
