@@ -818,6 +818,12 @@ def _trim(path: RibPath, spacing_mm: float, midline: float, sign: int, options) 
     return keep
 
 
+def _steep(path: RibPath, options) -> np.ndarray:
+    """Bool per path node: the path runs steeper than ``flat_within_deg`` from the horizontal there (the
+    lateral arc, seen edge on); elsewhere the ray sees the rib's flat side."""
+    return np.abs(path.normals[:, 0]) < np.cos(np.deg2rad(options.flat_within_deg))
+
+
 def fill_half_heights(path: RibPath, spacing_mm: float, options) -> np.ndarray:
     """The mask's half-height (px) along the path: the measured one, at least ``flat_min_half_mm``
     where the path runs within ``flat_within_deg`` of the horizontal (the posterior and anterior
@@ -825,9 +831,8 @@ def fill_half_heights(path: RibPath, spacing_mm: float, options) -> np.ndarray:
     ``edge_on_max_half_mm`` where steeper (the lateral arc, where the ray runs along the chest wall
     and the run across is the rib's thickness). Both bounds hedge the path's error, too: a path a
     few mm off the rib's centre loses less of it."""
-    flat = np.abs(path.normals[:, 0]) >= np.cos(np.deg2rad(options.flat_within_deg))
-    return np.where(flat, np.maximum(path.half_heights_px, options.flat_min_half_mm / spacing_mm),
-                    np.minimum(path.half_heights_px, options.edge_on_max_half_mm / spacing_mm))
+    return np.where(_steep(path, options), np.minimum(path.half_heights_px, options.edge_on_max_half_mm / spacing_mm),
+                    np.maximum(path.half_heights_px, options.flat_min_half_mm / spacing_mm))
 
 
 def arc_edge_pair_px(path: RibPath, features, spacing_mm: float, midline: float, options):
@@ -839,8 +844,8 @@ def arc_edge_pair_px(path: RibPath, features, spacing_mm: float, midline: float,
     thickness, edge on). ``None`` if there is no such node or no edge pair."""
     sign = _side_sign(path.name.split("_")[1])
     lateral = _lateral_index(path, midline, sign)
-    steep = np.abs(path.normals[:, 0]) < np.cos(np.deg2rad(options.flat_within_deg))
-    near = steep & path.keep & (np.abs(path.rows - path.rows[lateral]) <= options.arc_window_mm / spacing_mm)
+    close = np.abs(path.rows - path.rows[lateral]) <= options.arc_window_mm / spacing_mm
+    near = _steep(path, options) & path.keep & close
     if not near.any():
         return None
     start, stop, step = (v / spacing_mm for v in options.arc_search_half_mm)
@@ -879,8 +884,7 @@ def fit_lateral_arc(path: RibPath, features, spacing_mm: float, midline: float, 
     halves = fill_half_heights(path, spacing_mm, options)
     measured = arc_edge_pair_px(path, features, spacing_mm, midline, options) if options.arc_width_search else None
     if measured is not None:
-        steep = np.abs(path.normals[:, 0]) < np.cos(np.deg2rad(options.flat_within_deg))
-        halves = np.where(steep, measured[0], halves)
+        halves = np.where(_steep(path, options), measured[0], halves)
     path.half_heights_px = halves
     return path
 
