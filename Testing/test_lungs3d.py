@@ -262,6 +262,44 @@ def test_recess_widens_the_field_medially_at_mid_depth_only():
         lungs3d.LungOptions(recess_sides=("middle",))
 
 
+def test_medial_shift_follows_the_patients_rotation():
+    cage = np.zeros((1, 1, 20), bool)
+    cage[:, :, 5:15] = True  # mid-depth at k = 9.5 (voxel centres), 2 mm voxels
+    assert lungs3d.medial_shift_mm(cage, "right", 0.0, 2.0) == 0.0
+    right = lungs3d.medial_shift_mm(cage, "right", -10.0, 2.0)[0, 0]  # the right side turned forward
+    left = lungs3d.medial_shift_mm(cage, "left", -10.0, 2.0)[0, 0]
+    front_mm = (9.5 - 5) * 2.0
+    assert right[5] == pytest.approx(front_mm * np.sin(np.radians(10.0)), rel=1e-5)  # front: toward the left
+    assert right[14] < 0 and left[5] == pytest.approx(-right[5]) and abs(right[9] + right[10]) < 1e-6
+    assert lungs3d.medial_shift_mm(cage, "right", 10.0, 2.0)[0, 0, 5] == pytest.approx(-right[5])
+
+
+def test_anterior_wedge_reaches_further_medially_on_the_side_turned_forward():
+    lateral = lateral_box((10, 90), (5, 95))
+
+    def right_lung(angle):
+        options = lungs3d.LungOptions(prior_rotation=angle, recess_medial_mm=0.0)
+        return _mask_of(lungs3d.reconstruct_lungs(two_lung_mask(), cage_points(), FRAME, lateral_lung_mask=lateral,
+                                                  options=options), "right")
+
+    straight, turned = right_lung(0.0), right_lung(-10.0)  # -10 deg: the right side forward, its front medial
+    assert turned[50, 61, 12] and not straight[50, 61, 12]  # 22 mm medial of the field at the front
+    assert turned.sum() > straight.sum()
+    assert lungs3d.LungOptions().prior_rotation == "from_cage"
+
+
+def test_posterior_recess_reaches_below_the_lateral_fields_bottom():
+    lateral = lateral_box((10, 60), (5, 95))  # the lateral field ends above the PA fields' bottom (row 65)
+    on = lungs3d.reconstruct_lungs(two_lung_mask(), cage_points(), FRAME, lateral_lung_mask=lateral)
+    off = lungs3d.reconstruct_lungs(two_lung_mask(), cage_points(), FRAME, lateral_lung_mask=lateral,
+                                    options=lungs3d.LungOptions(recess_below_dome=False))
+    q, p = _mask_of(on, "left"), _mask_of(off, "left")
+    # column 75: the disk ends at row 61 there, its lowest row is 65; the lateral field ends at row 59
+    assert q[63, 75, 80] and not p[63, 75, 80]  # below the lateral field and the column, at the back
+    assert not q[63, 75, 20]  # not in front
+    assert not q[68, 75, 80]  # not below the lung's own PA field
+
+
 def test_pa_field_rays_reach_below_the_lateral_fields_dome():
     lateral = lateral_box((10, 70), (10, 90))
     lateral[40:70, 30:70] = False  # the dome's top seen from the side, at mid depth
@@ -385,8 +423,9 @@ def test_rotation_option_takes_the_cage_estimate_or_an_angle():
     from XrayRibLungReconLib.rib_cage import PatientRotation
 
     def run(rotation_option, rotation=None):
+        options = lungs3d.LungOptions(rotation=rotation_option, prior_rotation="none")
         return lungs3d.reconstruct_lungs(two_lung_mask(), cage_points(), FRAME, lateral_lung_mask=_rotation_lateral(),
-                                         options=lungs3d.LungOptions(rotation=rotation_option), rotation=rotation)
+                                         options=options, rotation=rotation)
 
     turned = PatientRotation(angle_deg=10.0)
     none = run("none", turned)
@@ -401,9 +440,10 @@ def test_rotation_option_takes_the_cage_estimate_or_an_angle():
 
 
 @pytest.mark.parametrize("value", ["guess", float("nan"), 90.0, True, None])
-def test_bad_rotation_option_is_named(value):
-    with pytest.raises(GeometryError, match="rotation"):
-        lungs3d.LungOptions(rotation=value)
+@pytest.mark.parametrize("name", ["rotation", "prior_rotation"])
+def test_bad_rotation_option_is_named(name, value):
+    with pytest.raises(GeometryError, match=name):
+        lungs3d.LungOptions(**{name: value})
 
 
 def test_rotation_without_an_angle_is_named():

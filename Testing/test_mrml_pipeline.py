@@ -148,6 +148,22 @@ def test_the_reduction_slider_only_refines_again(stages):
         XrayRibLungReconLogic().refineLungs(0.5)
 
 
+def test_the_cages_rotation_reaches_the_lung_stage(stages):
+    logic, nodes = stages
+    from XrayRibLungReconLib.logic import ROTATION_ATTRIBUTE
+
+    interior = nodes["interior"]
+    stored = interior.GetAttribute(ROTATION_ATTRIBUTE)
+    assert float(stored) == pytest.approx(logic.ribCage.rotation.angle_deg, abs=1e-3)
+    assert logic._rotationOf(interior).angle_deg == pytest.approx(float(stored))
+    interior.SetAttribute(ROTATION_ATTRIBUTE, "nan")
+    try:
+        with pytest.raises(XrayReconError, match="RotationDeg"):
+            logic.reconstructLungs(nodes["lungs"], nodes["pa"], nodes["lateral"], interior, nodes["points"])
+    finally:
+        interior.SetAttribute(ROTATION_ATTRIBUTE, stored)
+
+
 def test_segment_edits_feed_the_next_stage(stages):
     logic, nodes = stages
     segmentation = nodes["ribs"].GetSegmentation()

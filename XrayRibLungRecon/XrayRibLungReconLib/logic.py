@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import os
 
 import numpy as np
@@ -30,6 +31,7 @@ logger = logging.getLogger(__name__)
 FRAME_ATTRIBUTE = mrml.FRAME_ATTRIBUTE
 VIEW_ATTRIBUTE = mrml.VIEW_ATTRIBUTE
 HISTORY_ATTRIBUTE = "XrayRibLungRecon.History"
+ROTATION_ATTRIBUTE = "XrayRibLungRecon.RotationDeg"  # on the interior-points model: the cage's patient rotation
 LUNG_COLORS = {"lung_left": (0.35, 0.65, 0.95), "lung_right": (0.95, 0.55, 0.35)}
 RIB_COLOR = (0.93, 0.88, 0.75)
 
@@ -393,10 +395,29 @@ class XrayRibLungReconLogic(ScriptedLoadableModuleLogic):
         interiorNode = mrml.pointsToModelNode(cage.all_interior_points(), scene, "Rib cage interior points",
                                               interiorNode)
         interiorNode.GetDisplayNode().SetVisibility(False)
+        if cage.rotation is not None:  # the lung stage's priors follow it
+            interiorNode.SetAttribute(ROTATION_ATTRIBUTE, f"{cage.rotation.angle_deg:.3f}")
         self.ribCage = cage
         return modelNode, interiorNode, cage
 
     # --- stage 5: the 3D lungs ------------------------------------------------------------
+    @staticmethod
+    def _rotationOf(interiorNode):
+        """The patient rotation the rib-cage stage stored on its interior-points node, or None."""
+        from .rib_cage import PatientRotation
+
+        text = interiorNode.GetAttribute(ROTATION_ATTRIBUTE)
+        if text is None:
+            return None
+        try:
+            angle = float(text)
+        except ValueError:
+            angle = math.nan
+        if not math.isfinite(angle):
+            raise InputImageError(f"model '{interiorNode.GetName()}' has a bad {ROTATION_ATTRIBUTE} ({text!r}): "
+                                  "rebuild the rib cage")
+        return PatientRotation(angle_deg=angle, source=f"attribute of '{interiorNode.GetName()}'")
+
     def reconstructLungs(self, lungSegmentationNode, paNode, lateralNode, interiorNode, lateralPointsNode=None,
                          reduction=None, leftModelNode=None, rightModelNode=None, lateralLungField=True):
         """Lungs carved from the rib cage interior by the extruded PA lung fields (and, with
@@ -419,7 +440,7 @@ class XrayRibLungReconLogic(ScriptedLoadableModuleLogic):
         lungs = reconstruct_lungs(mask, mrml.modelNodeToPoints(interiorNode), frame, borders=borders,
                                   pa_image=mrml.radiographFromVolumeNode(paNode, PA).pixels,
                                   lateral_image=lateralPixels, options=options, progress=self._progress,
-                                  lateral_lung_mask=lateralField)
+                                  lateral_lung_mask=lateralField, rotation=self._rotationOf(interiorNode))
         for warning in lungs.warnings:
             self._log(warning, logging.WARNING)
         scene = paNode.GetScene()

@@ -30,7 +30,11 @@ own rays: such a ray meets no organ below the diaphragm, while the lateral field
 the higher dome of the two, so the lung beside the dome (the costophrenic recesses) lies below
 it -- and widens the drawn field medially in front, by 25 mm at the front of the cage tapering
 to 0 at 35 % of its depth (the anterior junction, where the lungs reach toward the midline in
-front of the mediastinum's widest part; cut by the lateral field, so only with one). The
+front of the mediastinum's widest part; cut by the lateral field, so only with one). The wedge and the
+recess follow the patient's rotation estimated from the rib cage (a turned chest moves the midline in front of
+the mediastinum sideways in the PA view, ``medial_shift_mm``), and with a lateral field the posterior recess also
+reaches below the lateral field's bottom, down to the lung's own PA field bottom (the lateral field ends at the
+higher dome, the lung behind the lower one lies below it). The
 voxels of the support inside the cage hull (``voxel_mm`` grid) are meshed by marching cubes after ``smoothing_mm`` of
 Gaussian smoothing (at ``surface_level``, slightly outside the voxel boundary to make up for the
 smoothing's and the subdivision's shrinkage), then refined like the intersection.
@@ -98,6 +102,16 @@ ROTATIONS = ("from_cage", "none")
 LEVEL_WITH_LATERAL = 0.42  # the support's iso-level when the lateral field bounds it (LungOptions.surface_level)
 
 
+def _check_rotation_option(name: str, value) -> None:
+    if isinstance(value, str):
+        if value not in ROTATIONS:
+            raise GeometryError(f"lung option {name} is {value!r} (must be one of {', '.join(ROTATIONS)} or an angle "
+                                "in degrees)")
+    elif isinstance(value, bool) or not (isinstance(value, (int, float)) and math.isfinite(value)
+                                         and abs(value) <= 45.0):
+        raise GeometryError(f"lung option {name} is {value!r} (an angle must be a number within +-45 degrees)")
+
+
 @dataclass
 class LungOptions:
     """Settings of the lung stage. Lengths in mm."""
@@ -107,9 +121,9 @@ class LungOptions:
     extend_down: bool = True  # support with a lateral field: PA field columns down to the cage's bottom
     engine: str = "manifold"  # Boolean engine: "manifold" or "vtk" (falls back to vtk without manifold3d)
     # quadric decimation reduction (0..1 of the evened mesh's triangles): the largest reduction within 0.001
-    # of the best mean Dice in the sweep of benchmark_lungs3d.py (3 cases x 2 support inputs, reference CT,
-    # with the anatomical priors: 0.0/0.5/0.7/0.8/0.9/0.95 -> 0.8245/0.8245/0.8245/0.8242/0.8235/0.8183)
-    reduction: float = 0.8
+    # of the best mean Dice in the sweep of benchmark_lungs3d.py (4 cases x 2 support inputs, reference CT,
+    # with the anatomical priors: 0.0/0.5/0.7/0.8/0.9/0.95 -> 0.8480/0.8482/0.8484/0.8489/0.8487/0.8430)
+    reduction: float = 0.9
     subdivisions: int = 1  # Loop subdivision passes
     contour_step_mm: float = 3.0  # vertex spacing of the discretized PA contour
     depth_margin_mm: float = 5.0  # the extrusion reaches this far beyond the cage's depth
@@ -151,6 +165,18 @@ class LungOptions:
     pa_rays_below_dome: bool = True  # with a lateral field: the rays of the drawn PA field meet no organ below the
     #   diaphragm, so there the lateral field only bounds the lung in front, behind and above, not from below (the
     #   lateral field's bottom is the higher dome of the two, the lung beside the dome lies below it)
+    recess_below_dome: bool = True  # with a lateral field: the posterior recess (``posterior_down_fraction``) also
+    #   reaches below the lateral field's bottom, down to the lung's own PA field bottom (the same argument: the lung
+    #   behind the lower dome lies below the higher one). Measured on 7 settings (true inputs + lateral field, with
+    #   ``prior_rotation``): mean distance 4.74 -> 4.53 mm, worst 5.53 -> 4.84 mm, 95 % distance 18-26 -> 16-18 mm;
+    #   a margin below the field bottom (5 / 10 mm) was worse (4.60 / 4.67)
+    prior_rotation: str | float = "from_cage"  # the patient's rotation the medial priors follow: "from_cage" (the
+    #   rib cage's estimate), "none" or an angle (degrees, as ``rotation``). Turning the chest by a moves a point at
+    #   depth d (mm in front of the cage's mid-depth) by -d sin(a) toward the patient's left in the PA view, so the
+    #   anterior wedge and the recess reach that much further medially on one side and less on the other
+    #   (``medial_shift_mm``). Measured on 7 settings (-8..+8 deg, true inputs + lateral field): mean distance
+    #   4.92 -> 4.74 mm, worst (-8 deg) 6.03 -> 5.53 mm; the angle x 1.5 was no better (4.76); following the
+    #   rotation in the depth fractions too (the wedge's, the heart's, the recess's) was worse (-8 deg: 5.62)
     rotation: str | float = "none"  # the patient's rotation about the vertical axis, for the lateral field (support
     #   only): "none", "from_cage" (the rib cage's estimate passed to reconstruct_lungs as ``rotation``) or an angle
     #   (degrees, + turns the patient's left side forward, as simulation.SimulationSettings.rotation_deg). The lateral
@@ -181,14 +207,8 @@ class LungOptions:
         if self.posterior_medial_mm < 0 or self.anterior_medial_mm < 0 or any(m < 0 for m in margins):
             raise GeometryError("lung options posterior_medial_mm, anterior_medial_mm, bottom_margin_mm and "
                                 "bottom_margin_lateral_mm must not be negative")
-        if isinstance(self.rotation, str):
-            if self.rotation not in ROTATIONS:
-                raise GeometryError(f"lung option rotation is {self.rotation!r} (must be one of "
-                                    f"{', '.join(ROTATIONS)} or an angle in degrees)")
-        elif isinstance(self.rotation, bool) or not (isinstance(self.rotation, (int, float))
-                                                     and math.isfinite(self.rotation) and abs(self.rotation) <= 45.0):
-            raise GeometryError(f"lung option rotation is {self.rotation!r} (an angle must be a number within +-45 "
-                                "degrees)")
+        for name in ("rotation", "prior_rotation"):
+            _check_rotation_option(name, getattr(self, name))
         if not self.recess_medial_mm >= 0:
             raise GeometryError(f"lung option recess_medial_mm is {self.recess_medial_mm} (must not be negative)")
         if not (len(self.recess_depth) == 2 and 0.0 <= self.recess_depth[0] < self.recess_depth[1] <= 1.0):
@@ -847,6 +867,7 @@ def reconstruct_lungs(lung_mask_pa: np.ndarray, interior_points: np.ndarray, fra
         if not lateral_lung_mask.any():
             raise MaskError("lateral lung mask is empty")
     rotation_deg = lung_rotation_deg(options, rotation)
+    prior_rotation_deg = lung_rotation_deg(options, rotation, "prior_rotation")
     engine = options.engine
     if engine == "manifold" and manifold3d is None:
         warnings.append("manifold3d is not installed: the Boolean uses VTK (slower, less robust)")
@@ -879,7 +900,7 @@ def reconstruct_lungs(lung_mask_pa: np.ndarray, interior_points: np.ndarray, fra
     if options.method == "support":
         report(0.4, "lung support: rib cage, PA fields" + (", lateral field" if lateral_lung_mask is not None else ""))
         t = time.perf_counter()
-        raw = lung_support_meshes(fields, hull, frame, options, lateral_lung_mask, rotation_deg)
+        raw = lung_support_meshes(fields, hull, frame, options, lateral_lung_mask, rotation_deg, prior_rotation_deg)
         stages["support"] = raw
         timings["support"] = time.perf_counter() - t
 
@@ -899,17 +920,33 @@ def reconstruct_lungs(lung_mask_pa: np.ndarray, interior_points: np.ndarray, fra
     return LungModels(refined, stages, volumes, timings, warnings)
 
 
-def lung_rotation_deg(options: LungOptions, rotation=None) -> float:
-    """The rotation (degrees) the support uses: ``options.rotation``'s angle, the cage's estimate
-    (``rotation.angle_deg``) for "from_cage", 0 for "none" or when the cage gave none."""
-    if not isinstance(options.rotation, str):
-        return float(options.rotation)
-    if options.rotation == "none" or rotation is None:
+def lung_rotation_deg(options: LungOptions, rotation=None, name: str = "rotation") -> float:
+    """The rotation (degrees) the support uses for option ``name`` ("rotation" or "prior_rotation"): its angle, the
+    cage's estimate (``rotation.angle_deg``) for "from_cage", 0 for "none" or when the cage gave none."""
+    setting = getattr(options, name)
+    if not isinstance(setting, str):
+        return float(setting)
+    if setting == "none" or rotation is None:
         return 0.0
     angle = getattr(rotation, "angle_deg", None)
     if angle is None or not math.isfinite(float(angle)):
         raise GeometryError(f"rotation {rotation!r} has no finite angle_deg (a rib_cage.PatientRotation is expected)")
     return float(angle)
+
+
+def medial_shift_mm(cage: np.ndarray, side: str, rotation_deg: float, voxel_mm: float) -> np.ndarray | float:
+    """Float grid volume: how far (mm) the patient's midline at each voxel's depth lies medial, in the PA view, of
+    where it lies at the middle of the cage's depth (on the voxel's (S, R) line) when the patient is turned by
+    ``rotation_deg`` (+ turns the left side forward): a point ``d`` mm in front of the middle moves by
+    ``-d sin(a)`` toward the patient's left. 0.0 (a float) when the angle is 0."""
+    if rotation_deg == 0.0:
+        return 0.0
+    front = np.argmax(cage, axis=2).astype(np.float32)
+    back = (cage.shape[2] - 1 - np.argmax(cage[:, :, ::-1], axis=2)).astype(np.float32)
+    k = np.arange(cage.shape[2], dtype=np.float32)[None, None, :]
+    in_front_mm = (0.5 * (front + back)[:, :, None] - k) * voxel_mm
+    toward_left = -in_front_mm * math.sin(math.radians(rotation_deg))
+    return toward_left if side == "right" else -toward_left  # the right lung's medial side is the patient's left
 
 
 def depth_fraction(cage: np.ndarray) -> np.ndarray:
@@ -937,34 +974,38 @@ def medial_distance_mm(region_grid: np.ndarray, side: str, voxel_mm: float) -> n
 
 
 def medial_widening(region: np.ndarray, side: str, frame: ImageFrame, grid: WorkGrid, cage: np.ndarray,
-                    allowed_mm: np.ndarray) -> np.ndarray:
+                    allowed_mm: np.ndarray, shift_mm: np.ndarray | float = 0.0) -> np.ndarray:
     """Bool grid volume: the cage voxels at most ``allowed_mm`` (grid volume, mm) medial of the PA region's (px)
-    medial edge in their row."""
+    medial edge in their row; where ``allowed_mm`` > 0 it is moved by ``shift_mm`` (``medial_shift_mm``: the
+    patient's rotation), not below 0."""
+    allowed_mm = np.where(allowed_mm > 0, np.maximum(allowed_mm + shift_mm, 0.0), 0.0)
     pa = mask_on_grid(region, frame, grid, "pa")
     distance = medial_distance_mm(pa, side, grid.voxel_mm)
     return cage & (allowed_mm > 0) & (distance[:, :, None] <= allowed_mm)
 
 
 def anterior_medial_wedge(region: np.ndarray, side: str, frame: ImageFrame, grid: WorkGrid, cage: np.ndarray,
-                          reach_mm: float, fraction: float, depths: np.ndarray | None = None) -> np.ndarray:
+                          reach_mm: float, fraction: float, depths: np.ndarray | None = None,
+                          shift_mm: np.ndarray | float = 0.0) -> np.ndarray:
     """Bool grid volume: the PA region (px) widened medially by ``reach_mm`` at the front of the cage, the
-    widening shrinking linearly to 0 at ``fraction`` of the depth (a wedge in each axial slice). ``depths``:
-    ``depth_fraction(cage)`` when the caller has it already."""
+    widening shrinking linearly to 0 at ``fraction`` of the depth (a wedge in each axial slice) and moved by
+    ``shift_mm`` (``medial_widening``). ``depths``: ``depth_fraction(cage)`` when the caller has it already."""
     depths = depth_fraction(cage) if depths is None else depths
     allowed = reach_mm * np.clip(1.0 - depths / fraction, 0.0, 1.0)
-    return medial_widening(region, side, frame, grid, cage, allowed)
+    return medial_widening(region, side, frame, grid, cage, allowed, shift_mm)
 
 
 def medial_recess(region: np.ndarray, side: str, frame: ImageFrame, grid: WorkGrid, cage: np.ndarray,
-                  reach_mm: float, window: tuple, depths: np.ndarray | None = None) -> np.ndarray:
+                  reach_mm: float, window: tuple, depths: np.ndarray | None = None,
+                  shift_mm: np.ndarray | float = 0.0) -> np.ndarray:
     """Bool grid volume: the PA region (px) widened medially by up to ``reach_mm`` between the depth fractions
-    ``window`` (front, back), the widening rising linearly from 0 at both ends to ``reach_mm`` at the middle.
-    ``depths``: ``depth_fraction(cage)`` when the caller has it already."""
+    ``window`` (front, back), the widening rising linearly from 0 at both ends to ``reach_mm`` at the middle, and
+    moved by ``shift_mm`` (``medial_widening``). ``depths``: ``depth_fraction(cage)`` when the caller has it."""
     depths = depth_fraction(cage) if depths is None else depths
     front, back = window
     middle, half = 0.5 * (front + back), 0.5 * (back - front)
     allowed = reach_mm * np.clip(1.0 - np.abs(depths - middle) / half, 0.0, 1.0)
-    return medial_widening(region, side, frame, grid, cage, allowed)
+    return medial_widening(region, side, frame, grid, cage, allowed, shift_mm)
 
 
 def _posterior_medial_band(region: np.ndarray, side: str, frame: ImageFrame, grid: WorkGrid, options: LungOptions,
@@ -987,22 +1028,26 @@ def _posterior_medial_band(region: np.ndarray, side: str, frame: ImageFrame, gri
 
 
 def lung_support_meshes(fields: dict[str, np.ndarray], hull: vtkPolyData, frame: ImageFrame, options: LungOptions,
-                        lateral_lung_mask: np.ndarray | None = None,
-                        rotation_deg: float = 0.0) -> dict[str, vtkPolyData]:
+                        lateral_lung_mask: np.ndarray | None = None, rotation_deg: float = 0.0,
+                        prior_rotation_deg: float = 0.0) -> dict[str, vtkPolyData]:
     """Per lung, the closed surface of the voxels inside the rib-cage hull, the extruded PA support field
     (``support_fields``) and, when given, the extruded lateral lung field. Anatomical priors (``LungOptions``):
     below the field only the back ``posterior_down_fraction`` of the depth, to ``bottom_margin_mm`` below
-    the lung's own field (the posterior recess); the heart's notch carved over the front
-    ``heart_depth_fraction``; the paravertebral band ``posterior_medial_mm`` behind the mediastinum; the
-    anterior wedge ``anterior_medial_mm``; with ``pa_rays_below_dome`` the drawn field's rays bounded by the
-    lateral field in front, behind and above only.
+    the lung's own field (the posterior recess; with ``recess_below_dome`` also below the lateral field's bottom);
+    the heart's notch carved over the front ``heart_depth_fraction``; the paravertebral band
+    ``posterior_medial_mm`` behind the mediastinum; the anterior wedge ``anterior_medial_mm`` and the recess
+    ``recess_medial_mm``, both following the patient's rotation ``prior_rotation_deg``; with ``pa_rays_below_dome``
+    the drawn field's rays bounded by the lateral field in front, behind and above only.
     With ``posterior_down_fraction`` 0 and a lateral field every column continues to the image bottom.
     ``rotation_deg``: the patient's rotation; each lung takes its part of the lateral field
     (``lateral_fields_per_lung``)."""
     grid = work_grid(frame, options.voxel_mm)
-    lateral = None
+    lateral = lateral_down = None
     if lateral_lung_mask is not None:
         lateral = lateral_fields_per_lung(lateral_lung_mask, fields, frame, rotation_deg)
+        if options.pa_rays_below_dome or options.recess_below_dome:  # cut per lung after continuing down
+            lateral_down = lateral_fields_per_lung(continue_down(_largest_filled(lateral_lung_mask)), fields, frame,
+                                                   rotation_deg)
     cage = hull_mask(hull, grid)
     margin_mm = options.bottom_margin_mm if lateral_lung_mask is None else options.bottom_margin_lateral_mm
     margin_px = None if margin_mm is None else margin_mm / frame.spacing_mm
@@ -1013,23 +1058,24 @@ def lung_support_meshes(fields: dict[str, np.ndarray], hull: vtkPolyData, frame:
     if posterior_down:
         lowered = _field_support(support_fields(fields, options.convex_fields, True, margin_px), frame, grid,
                                  lateral)
+        if lateral_down is not None and options.recess_below_dome:
+            below_dome = _field_support(support_fields(fields, options.convex_fields, True, 0.0), frame, grid,
+                                        lateral_down)
+            lowered = {side: lowered[side] | below_dome[side] for side in SIDES}
         back = cage & ~anterior_part(cage, 1.0 - options.posterior_down_fraction)
         for side in SIDES:
             supports[side] |= lowered[side] & back
     front = None
     if options.convex_fields and options.heart_depth_fraction > 0:
         front = anterior_part(cage, options.heart_depth_fraction)
-    lateral_down = None
-    if lateral is not None and options.pa_rays_below_dome:  # cut per lung after continuing down (else undone)
-        lateral_down = lateral_fields_per_lung(continue_down(_largest_filled(lateral_lung_mask)), fields, frame,
-                                               rotation_deg)
     wedge_on = options.anterior_medial_mm > 0 and lateral_lung_mask is not None  # without one: measured +4 % volume
     depths = depth_fraction(cage) if wedge_on or options.recess_medial_mm > 0 else None
     out = {}
     for side in SIDES:
         support = supports[side]
         lateral_grid = None if lateral is None else mask_on_grid(lateral[side], frame, grid, "lat")
-        if lateral_down is not None:
+        shift = medial_shift_mm(cage, side, prior_rotation_deg, grid.voxel_mm) if depths is not None else 0.0
+        if lateral_down is not None and options.pa_rays_below_dome:
             down = mask_on_grid(lateral_down[side], frame, grid, "lat")
             support |= mask_on_grid(fields[side], frame, grid, "pa")[:, :, None] & down[:, None, :]
         if front is not None and side in options.heart_sides:
@@ -1038,10 +1084,10 @@ def lung_support_meshes(fields: dict[str, np.ndarray], hull: vtkPolyData, frame:
             support &= ~(_extrude_pa(notch, frame, grid) & front)
         if wedge_on:
             support |= anterior_medial_wedge(fields[side], side, frame, grid, cage, options.anterior_medial_mm,
-                                             options.anterior_medial_fraction, depths) & lateral_grid[:, None, :]
+                                             options.anterior_medial_fraction, depths, shift) & lateral_grid[:, None, :]
         if options.recess_medial_mm > 0 and side in options.recess_sides:
             recess = medial_recess(fields[side], side, frame, grid, cage, options.recess_medial_mm,
-                                   options.recess_depth, depths)
+                                   options.recess_depth, depths, shift)
             support |= recess if lateral_grid is None else recess & lateral_grid[:, None, :]
         if options.posterior_medial_mm > 0 and side in options.posterior_medial_sides:
             support |= _posterior_medial_band(regions[side], side, frame, grid, options, cage, lateral_grid)
