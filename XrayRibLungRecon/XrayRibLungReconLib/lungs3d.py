@@ -122,8 +122,9 @@ class LungOptions:
     engine: str = "manifold"  # Boolean engine: "manifold" or "vtk" (falls back to vtk without manifold3d)
     # quadric decimation reduction (0..1 of the evened mesh's triangles): the largest reduction within 0.001
     # of the best mean Dice in the sweep of benchmark_lungs3d.py (4 cases x 2 support inputs, reference CT,
-    # with the anatomical priors: 0.0/0.5/0.7/0.8/0.9/0.95 -> 0.8480/0.8482/0.8484/0.8489/0.8487/0.8430)
-    reduction: float = 0.9
+    # with the anatomical priors: 0.0/0.5/0.7/0.8/0.9/0.95 -> 0.8480/0.8482/0.8484/0.8489/0.8487/0.8430) that does
+    # not move the surface: 0.9 is within 0.001 Dice but raised the mean distance by 0.02-0.11 mm on 9 settings
+    reduction: float = 0.8
     subdivisions: int = 1  # Loop subdivision passes
     contour_step_mm: float = 3.0  # vertex spacing of the discretized PA contour
     depth_margin_mm: float = 5.0  # the extrusion reaches this far beyond the cage's depth
