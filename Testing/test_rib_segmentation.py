@@ -366,3 +366,145 @@ def test_a_sharply_turning_path_leaves_no_notch_at_its_turn():
     expected = measure_rib(band, "rib_left_1", 1.0).bone_radius_px
     ours = measure_rib(mask, "rib_left_1", 1.0).bone_radius_px
     assert abs(ours - expected) <= 0.1 * expected, (ours, expected)
+
+
+def shifted_spine_pa(shift_px, numbers=(3, 4, 5), gap_px=16.5):
+    """The phantom with its spine and ribs ``shift_px`` to the image's right of the lung fields' midline (as
+    the spine of a rotated patient), the ribs' innermost pixels ``gap_px`` from the spine's axis (33 mm at
+    2 mm pixels). Returns (image, truth masks, lung, lateral-arc seeds)."""
+    rows, cols = np.mgrid[0:SHAPE[0], 0:SHAPE[1]].astype(float)
+    spine = MIDLINE + shift_px
+    lung = np.zeros(SHAPE, bool)
+    for sign in (1, -1):
+        lung |= ((rows - 75) / 55) ** 2 + ((cols - (MIDLINE + sign * 40)) / 30) ** 2 <= 1
+    image = np.where(lung, 0.25, 0.55)
+    image[np.abs(cols - spine) < 8] = 0.8
+    truth, seeds = {}, {}
+    phi = np.deg2rad(np.linspace(-90, 35, 400))
+    for side, sign in (("left", 1), ("right", -1)):
+        reach = 48.0 - sign * shift_px  # the lateral arcs stay with the lungs
+        for number in numbers:
+            r = 30 + number * LEVEL + 26.0 * np.sin(phi)
+            c = spine + sign * (gap_px + 2.5 + reach * np.cos(phi))  # the band's round end: 2.5 px nearer
+            mask = np.zeros(SHAPE, bool)
+            for rr, cc in zip(r, c):
+                mask |= (rows - rr) ** 2 + (cols - cc) ** 2 <= 2.5 ** 2
+            truth[f"rib_{side}_{number}"] = mask
+            image = image + 0.25 * mask
+            i = int(np.argmax(sign * c))
+            seeds[("L" if side == "left" else "R") + str(number)] = (float(r[i]), float(c[i]))
+    image = image + np.random.default_rng(0).normal(0, 0.01, SHAPE)
+    return image.astype(np.float32), truth, lung, seeds
+
+
+def test_the_spine_axis_is_found_where_it_is_not_the_lung_fields_midline():
+    """A spine 10 mm off the lung fields' midline, straight or tilted by 8 mm over the lungs' height, is
+    found within 2 mm by ``spine_columns`` (mirror symmetry of the row bands), from which the ribs' medial
+    ends are measured."""
+    from XrayRibLungReconLib.rib_segmentation import RibSegmentationOptions, spine_columns
+
+    rows, cols = np.mgrid[0:SHAPE[0], 0:SHAPE[1]].astype(float)
+    lung = np.zeros(SHAPE, bool)
+    for sign in (1, -1):
+        lung |= ((rows - 75) / 55) ** 2 + ((cols - (MIDLINE + sign * 52)) / 24) ** 2 <= 1
+    lung_rows = np.nonzero(lung.any(axis=1))[0]
+    for axis in (np.full(SHAPE[0], MIDLINE + 5.0), MIDLINE + 3.0 + 4.0 * np.arange(SHAPE[0]) / SHAPE[0]):
+        image = np.where(lung, 0.25, 0.55)
+        image[np.abs(cols - axis[:, None]) < 8] = 0.8  # vertebral bodies
+        image[np.abs(np.abs(cols - axis[:, None]) - 12) < 2] += 0.1  # transverse processes
+        image = image + np.random.default_rng(4).normal(0, 0.01, SHAPE)
+        found = spine_columns(image.astype(np.float32), SPACING, MIDLINE, lung, RibSegmentationOptions())
+        assert np.abs(found[lung_rows] - axis[lung_rows]).max() * SPACING <= 2.0
+
+
+def test_rib_radius_from_masks_ending_at_the_spine():
+    """The ribs' medial ends sit on the spine (not on the lung fields' midline, which a rotated patient's
+    spine is off) and the mask stops ``medial_cut_mm`` from its axis: R (``measure_ribs``) is within 5 % of
+    the true masks' on both sides of a phantom whose spine is 10 mm off the lungs' midline. Before, the
+    fill's edges ran past the path's medial end, toward a midline taken from the lungs: 18-25 % off."""
+    from XrayRibLungReconLib.ribs import measure_ribs
+
+    image, truth, lung, seeds = shifted_spine_pa(5, numbers=(3, 4))
+    masks = segment_ribs(image, SPACING, seeds, lung_mask=lung)
+    ours, true = measure_ribs(masks, SPACING), measure_ribs(truth, SPACING)
+    errors = {n: abs(rib.rib_radius_px / true.ribs[n].rib_radius_px - 1) for n, rib in ours.ribs.items()}
+    assert max(errors.values()) <= 0.05, errors
+    for name, mask in masks.items():
+        sign = 1 if "left" in name else -1
+        assert (sign * (np.nonzero(mask)[1] - (MIDLINE + 5)) * SPACING >= 33.0 - SPACING).all(), name
+
+
+def long_lower_arc_pa():
+    """A lower rib whose lateral arc runs on down and out past the click (the chest widens below; 2 mm
+    pixels) and the click on it 32 mm above the arc's lateral-most point (a user clicks where the rib is
+    clear of its neighbours). Returns (image, truth mask, lung, seed)."""
+    rows, cols = np.mgrid[0:SHAPE[0], 0:SHAPE[1]].astype(float)
+    lung = np.zeros(SHAPE, bool)
+    for sign in (1, -1):
+        lung |= ((rows - 75) / 60) ** 2 + ((cols - (MIDLINE + sign * 40)) / 32) ** 2 <= 1
+    image = np.where(lung, 0.25, 0.55)
+    image[np.abs(cols - MIDLINE) < 8] = 0.8
+    phi = np.deg2rad(np.linspace(-90, 35, 500))
+    out = 1.0 + 0.8 * np.clip((phi + np.deg2rad(20)) / np.deg2rad(55), 0, 1)  # the chest widens below
+    r, c = 50.0 + 30.0 * out * np.sin(phi), MIDLINE + 16.5 + 35.0 * out * np.cos(phi)
+    mask = np.zeros(SHAPE, bool)
+    for rr, cc in zip(r, c):
+        mask |= (rows - rr) ** 2 + (cols - cc) ** 2 <= 2.5 ** 2
+    image = image + 0.25 * mask + np.random.default_rng(2).normal(0, 0.01, SHAPE)
+    lateral = int(np.argmax(c))
+    click = int(np.argmin(np.abs(r[:lateral] - (r[lateral] - 16.0))))
+    return image.astype(np.float32), mask, lung, (float(r[click]), float(c[click]))
+
+
+def test_a_lower_ribs_arc_is_followed_down_to_its_lateral_most_point():
+    """Ribs from ``lower_arc_from`` (9) on: the lateral arc may run ``lower_arc_below_seed_deg`` below the
+    click, so a click 32 mm above the lateral-most point still gives the mask's lateral-most point (``Sr``'s
+    and ``R``'s anchor) within 6 mm of the true one; with the upper ribs' 5 deg it turns back toward the
+    front about 18 mm too high."""
+    from XrayRibLungReconLib.rib_segmentation import RibSegmentationOptions
+    from XrayRibLungReconLib.ribs import measure_rib
+
+    image, truth, lung, seed = long_lower_arc_pa()
+    true_row = measure_rib(truth, "rib_left_9", SPACING).outermost_px[0]
+    lower = segment_ribs(image, SPACING, {"L9": seed}, lung_mask=lung)["rib_left_9"]
+    assert abs(measure_rib(lower, "rib_left_9", SPACING).outermost_px[0] - true_row) * SPACING <= 6.0
+    upper_rule = RibSegmentationOptions(lower_arc_from=13)
+    upper = segment_ribs(image, SPACING, {"L9": seed}, lung_mask=lung, options=upper_rule)["rib_left_9"]
+    assert (true_row - measure_rib(upper, "rib_left_9", SPACING).outermost_px[0]) * SPACING > 10.0
+
+
+def floating_rib_pa(share):
+    """A floating rib 11 (2 mm pixels): from the spine a short rise, then 100 mm down and out to a free,
+    tapering tip, with no anterior part; the click ``share`` of the way along. Returns (image, truth, lung,
+    seed)."""
+    rows, cols = np.mgrid[0:SHAPE[0], 0:SHAPE[1]].astype(float)
+    lung = np.zeros(SHAPE, bool)
+    for sign in (1, -1):
+        lung |= ((rows - 60) / 45) ** 2 + ((cols - (MIDLINE + sign * 40)) / 32) ** 2 <= 1
+    image = np.where(lung, 0.25, 0.55)
+    image[np.abs(cols - MIDLINE) < 8] = 0.8
+    t = np.linspace(0, 1, 300)
+    heading = np.deg2rad(-20 + 55 * np.clip(t / 0.3, 0, 1))  # 20 deg up, turning to 35 deg down
+    r, c = 95 + np.cumsum(np.sin(heading) / 6), MIDLINE + 19 + np.cumsum(np.cos(heading) / 6)
+    half = 2.5 * np.clip((1 - t) / 0.2, 0.3, 1)  # the tip tapers
+    mask = np.zeros(SHAPE, bool)
+    for rr, cc, hh in zip(r, c, half):
+        mask |= (rows - rr) ** 2 + (cols - cc) ** 2 <= hh ** 2
+    image = image + 0.25 * mask + np.random.default_rng(5).normal(0, 0.01, SHAPE)
+    k = int(share * len(t))
+    return image.astype(np.float32), mask, lung, (float(r[k]), float(c[k]))
+
+
+@pytest.mark.parametrize("share", [0.65, 0.8])
+def test_a_floating_rib_ends_at_its_tip_without_a_hook(share):
+    """Ribs 11-12 (``floating_ribs_from``) have no anterior part: the mask ends at the lateral tip (followed
+    on past the path's end by ``_extend_tip``) with the arc's measured half-height, so the run ``Sr`` takes at
+    its lateral-most point is within 1.5 px of the true tip's (1 px); the hook the anterior branch drew back
+    medially doubled it (3.5-4 px)."""
+    from XrayRibLungReconLib.ribs import measure_rib
+
+    image, truth, lung, seed = floating_rib_pa(share)
+    mask = segment_ribs(image, SPACING, {"L11": seed}, lung_mask=lung)["rib_left_11"]
+    ours, true = measure_rib(mask, "rib_left_11", SPACING), measure_rib(truth, "rib_left_11", SPACING)
+    assert abs(ours.bone_radius_px - true.bone_radius_px) <= 1.5, (ours.bone_radius_px, true.bone_radius_px)
+    assert dice(mask, truth) > 0.7

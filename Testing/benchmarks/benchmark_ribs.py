@@ -13,7 +13,7 @@ and noise, and prints per setting:
   The lung mask given to the segmentation is ``segment_lung_fields``' own.
 - **measurements** (``measure_ribs``) on the masks from the jittered clicks against the same
   measurements on the true masks: the error of ``rbar``, and per rib the median relative
-  error of ``Sr`` and ``R`` with the share of ribs within 10 %.
+  error of ``Sr`` and ``R`` with the share of ribs within 10 % (and in the summary, by rib number).
 - **lateral borders**: mean distance (mm) per border between the B-spline through the
   points and the true border. The true border is the rib cage's outline on the lateral
   image (``rib_cage_lateral``): per row its rear-most (front-most) column, the dips between
@@ -69,8 +69,9 @@ def seeds_in_own_rib(seeds, truth):
     return hits
 
 
-def measurement_errors(masks, truth, spacing):
-    """(rbar relative error, median |dSr|/Sr, share within 10 %, median |dR|/R, share within 10 %)."""
+def measurement_errors(masks, truth, spacing, by_number=None):
+    """(rbar relative error, median |dSr|/Sr, share within 10 %, median |dR|/R, share within 10 %);
+    ``by_number`` (a dict, if given) collects each rib's (|dSr|/Sr, |dR|/R) under its rib number."""
     try:
         ours = measure_ribs(masks, spacing)
         true = measure_ribs({name: truth[name] for name in masks}, spacing)
@@ -82,6 +83,8 @@ def measurement_errors(masks, truth, spacing):
         if name in true.ribs:
             sr.append(abs(rib.bone_radius_px - true.ribs[name].bone_radius_px) / true.ribs[name].bone_radius_px)
             rr.append(abs(rib.rib_radius_px - true.ribs[name].rib_radius_px) / true.ribs[name].rib_radius_px)
+            if by_number is not None:
+                by_number.setdefault(parse_rib_name(name)[1], []).append((sr[-1], rr[-1]))
     sr, rr = np.array(sr), np.array(rr)
     return rbar_error, np.median(sr), np.mean(sr <= 0.1), np.median(rr), np.mean(rr <= 0.1)
 
@@ -118,7 +121,7 @@ def main() -> None:
     args = parser.parse_args()
     ct = load_reference_ct()
     rng = np.random.default_rng(0)
-    totals, per_rib = {}, {}
+    totals, per_rib, measured = {}, {}, {}
     for spacing, rotation, noise in QUICK if args.quick else SWEEP:
         sim = simulate(ct, SimulationSettings(spacing_mm=spacing, rotation_deg=rotation, noise=noise))
         truth, lung_true = sim.rib_masks, sim.truth_masks["lung_mask_pa"]
@@ -153,7 +156,7 @@ def main() -> None:
         totals.setdefault("auto_lung", []).append(a_lung)
         totals.setdefault("auto_whole", []).append(a_whole)
         totals.setdefault("auto_hits", []).append(hits / max(1, len(auto)))
-        errors = measurement_errors(masks, truth, spacing)
+        errors = measurement_errors(masks, truth, spacing, measured)
         print(f"  measurements (clicks) vs true masks: rbar error {100 * errors[0]:.1f} %, Sr median error "
               f"{100 * errors[1]:.0f} % ({100 * errors[2]:.0f} % of ribs within 10 %), R median error "
               f"{100 * errors[3]:.0f} % ({100 * errors[4]:.0f} % within 10 %)")
@@ -194,6 +197,9 @@ def main() -> None:
     print(f"rbar error {100 * mean['rbar']:.1f} % (target <= 5 %); Sr median error {100 * mean['sr']:.0f} %, "
           f"{100 * mean['sr10']:.0f} % of ribs within 10 %; R median error {100 * mean['r']:.0f} %, "
           f"{100 * mean['r10']:.0f} % within 10 % (target: within 10 %)")
+    print("Sr / R median error by rib number (both sides, all settings): " + ", ".join(
+        f"{n}: {100 * np.median([e[0] for e in v]):.0f} / {100 * np.median([e[1] for e in v]):.0f} %"
+        for n, v in sorted(measured.items())))
     for name in ("clicked", "automatic", "auto + PA rows"):
         if f"{name} rear" in mean:
             print(f"lateral borders from {name} points: rear {mean[name + ' rear']:.1f} mm, front "

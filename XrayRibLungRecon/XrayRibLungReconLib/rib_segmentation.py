@@ -21,7 +21,10 @@ around its lateral arc by its two nearly parallel edges:
    sector. The rising part must end (the rib turn back toward the front) by
    ``arc_max_angle_deg`` below the centre or ``arc_below_seed_deg`` below the seed: a click is
    on the lateral arc, and without this the path runs on down the chest wall (the lung's edge
-   and the overlapping arcs of the ribs below) instead of turning into the anterior part.
+   and the overlapping arcs of the ribs below) instead of turning into the anterior part. From
+   rib ``lower_arc_from`` (9) on it may run ``lower_arc_below_seed_deg`` (25) below the seed: the
+   lower ribs' arcs run on down and out along the chest wall, which widens below, and a click where
+   the rib is clear of its neighbours lies up to 20-40 mm above the arc's lateral-most point.
    Steps are limited in slope and penalised by it. A seed well inside the lung
    (on the posterior part) gets centres tried down to two rib levels below it; not a seed on
    rib 1 (``arc_seed_ribs``): in PA rib 1 is all arc (its posterior part lies above the lung
@@ -56,8 +59,14 @@ around its lateral arc by its two nearly parallel edges:
    lateral-most point itself, where the followed path ends there, as rib 1's does); the
    polar path below is dropped. A side's ribs get theirs bottom up, and the other ribs' masks do not
    count as evidence (an anterior part crosses the posterior parts of the ribs below, it does not
-   run along them).
-6. **Extent and fill**: the rib is kept lateral of ``medial_gap_mm``. Along the path the rib's
+   run along them). The floating ribs (from ``floating_ribs_from``: 11, 12) have none: they end free
+   in the abdominal wall, so the path ends at its lateral-most point and is followed on to the tip
+   (``_extend_tip``), slim there (the arc's measured half-height).
+6. **Extent and fill**: the rib is kept lateral of ``medial_gap_mm``, and the mask is cut
+   ``medial_cut_mm`` (33) from the spine's axis (``spine_columns``: the mirror-symmetry axes of the
+   image's row bands, fitted by a line), the rib's visible medial end at the transverse process's tip:
+   the spine's axis, not the lung fields' midline, which in a rotated or tilted patient is up to 15 mm
+   off it (the spine lies behind the body's axis). Along the path the rib's
    half-height is the ``h`` with the best response (median smoothed), at least ``flat_min_half_mm``
    where the path runs within ``flat_within_deg`` of the horizontal (the ray sees the rib's flat
    side) and at most ``edge_on_max_half_mm`` where steeper (the lateral arc, seen edge on). On the
@@ -142,6 +151,20 @@ class RibSegmentationOptions:
     arc_window_mm: float = 12.0  # over the steep nodes this close (rows) to the lateral-most point
     arc_offset_mm: float = 3.0  # the rib's centre there may lie this far off the path (0: centred on it)
     arc_min_half_mm: float = 2.0  # the arc's measured half-height: at least this, at most edge_on_max_half_mm
+    lower_arc_from: int = 9  # from this rib on the lateral arc runs on longer below the click
+    lower_arc_below_seed_deg: float = 25.0  # arc_below_seed_deg for those ribs
+    floating_ribs_from: int = 11  # ribs 11-12 end free at their lateral tip: no anterior part, slim to the end
+    tip_max_mm: float = 40.0  # a floating rib is followed on past its path's end by at most this (0: not)
+    tip_fade: float = 0.5  # until the edge-pair response falls below this share of the rib's median
+    tip_turn_deg: float = 5.0  # turning at most this much per 2 mm step
+    tip_total_deg: float = 20.0  # and at most this much from the direction of its last tip_chord_mm
+    tip_chord_mm: float = 20.0  # the length of path whose direction the tip follows
+    spine_line: bool = True  # the ribs' medial ends measured from the spine's own axis (``spine_columns``)
+    spine_half_width_mm: float = 35.0  # half-width of the mirror-symmetric window about it (vertebra, rib heads)
+    spine_band_mm: float = 20.0  # height of the row bands whose symmetry axes the line is fitted to
+    spine_search_mm: float = 25.0  # the axis is sought this far either side of the midline
+    medial_cut: bool = True  # no mask closer than medial_cut_mm to the spine's axis (the fill's edges reached past it)
+    medial_cut_mm: float = 33.0  # the rib's visible medial end: the transverse process's tip, where the rib meets it
 
 
 @dataclass
@@ -213,6 +236,65 @@ def edge_features(pa: np.ndarray, spacing_mm: float, options: RibSegmentationOpt
     rms = np.sqrt(ndimage.gaussian_filter(grad_row ** 2 + grad_col ** 2, options.contrast_window_mm / spacing_mm))
     rms += 1e-6 * (rms.max() + 1e-12)
     return {"detail": detail, "grad_row": grad_row / rms, "grad_col": grad_col / rms}
+
+
+def _mirror_axis(profile: np.ndarray, around: float, half_px: float, search_px: float) -> float:
+    """Column (px) about which ``profile`` is most mirror-symmetric (correlation of its two sides over
+    ``half_px``), within ``search_px`` of ``around``, in half-pixel steps."""
+    offsets = np.arange(1.0, max(2.0, half_px))
+    axis = np.arange(len(profile))
+    best, best_col = -np.inf, around
+    for col in np.arange(around - search_px, around + search_px + 1e-9, 0.5):
+        medial, lateral = np.interp(col - offsets, axis, profile), np.interp(col + offsets, axis, profile)
+        if np.std(medial) < 1e-12 or np.std(lateral) < 1e-12:
+            continue
+        score = float(np.corrcoef(medial, lateral)[0, 1])
+        if score > best:
+            best, best_col = score, float(col)
+    return best_col
+
+
+def spine_columns(pa: np.ndarray, spacing_mm: float, midline: float, lung_mask: np.ndarray | None,
+                  options: RibSegmentationOptions) -> np.ndarray:
+    """The spine's axis as a column (px) per image row: the mirror-symmetry axes of the image's row bands
+    (``spine_band_mm`` tall, every half band, over the lung fields' rows; without a lung mask over 15-85 %
+    of the height) over ``spine_half_width_mm`` either side (the vertebra with the rib heads and
+    transverse processes), fitted by a straight line with outliers dropped. The ribs' medial ends sit on
+    the spine, which in a rotated patient (the spine lies behind the body's axis) or a tilted one is off
+    the lung fields' midline by up to 15 mm."""
+    image = normalized_image(pa)
+    height = image.shape[0]
+    if lung_mask is not None and np.any(lung_mask):
+        lung_rows = np.nonzero(np.any(lung_mask, axis=1))[0]
+        top, bottom = int(lung_rows.min()), int(lung_rows.max())
+    else:
+        top, bottom = int(0.15 * height), int(0.85 * height)
+    band = max(2, int(round(options.spine_band_mm / spacing_mm)))
+    centres, axes = [], []
+    for start in range(top, max(top + 1, bottom - band + 1), max(1, band // 2)):
+        profile = ndimage.gaussian_filter1d(image[start:start + band].mean(axis=0), 1.0 / spacing_mm)
+        centres.append(start + 0.5 * band)
+        axes.append(_mirror_axis(profile, midline, options.spine_half_width_mm / spacing_mm,
+                                 options.spine_search_mm / spacing_mm))
+    centres, axes = np.array(centres), np.array(axes)
+    if len(centres) < 3:
+        return np.full(height, float(midline))
+    fit = np.polyfit(centres, axes, 1)
+    for _ in range(3):  # drop the bands the heart or a clavicle made lopsided
+        residual = np.abs(axes - np.polyval(fit, centres))
+        inlier = residual <= 2.5 * np.median(residual) + 1e-9
+        if inlier.sum() < 3:
+            break
+        fit = np.polyfit(centres[inlier], axes[inlier], 1)
+    return np.polyval(fit, np.arange(height, dtype=float))
+
+
+def cut_medial(mask: np.ndarray, side: str, spine_cols: np.ndarray, gap_px: float) -> np.ndarray:
+    """``mask`` without the pixels closer than ``gap_px`` to the spine's axis (``spine_cols`` per row, px)
+    on the rib's side: medial of that the spine hides the rib, and the fill's edges reached past it."""
+    sign = _side_sign(side)
+    cols = np.arange(mask.shape[1])[None, :]
+    return mask & (sign * (cols - np.asarray(spine_cols)[:, None]) >= gap_px)
 
 
 def estimate_midline(pa: np.ndarray, spacing_mm: float, lung_mask: np.ndarray | None = None) -> float:
@@ -394,7 +476,8 @@ def _solve_rib(features, spacing_mm, key, seed, midline, centre_row, options, la
             band_radius = np.hypot(band_point[0] - centre[0], band_point[1] - centre[1])
             constraints[band_k] = np.abs(problem.radii - band_radius) <= options.seed_tolerance_mm / spacing_mm
     turn_k = int(np.searchsorted(problem.phis, min(-np.deg2rad(options.turn_sector_deg), seed_phi)))
-    last_rising = np.deg2rad(max(options.arc_max_angle_deg, np.rad2deg(seed_phi) + options.arc_below_seed_deg))
+    below_seed = options.lower_arc_below_seed_deg if key[1] >= options.lower_arc_from else options.arc_below_seed_deg
+    last_rising = np.deg2rad(max(options.arc_max_angle_deg, np.rad2deg(seed_phi) + below_seed))
     last_rising_k = int(np.searchsorted(problem.phis, last_rising))
     value, nxt, nxt_phase = _score_to_go(problem, constraints, turn_k, last_rising_k)
     start = value[0, 0].copy()
@@ -845,7 +928,7 @@ def arc_edge_pair_px(path: RibPath, features, spacing_mm: float, midline: float,
     sign = _side_sign(path.name.split("_")[1])
     lateral = _lateral_index(path, midline, sign)
     close = np.abs(path.rows - path.rows[lateral]) <= options.arc_window_mm / spacing_mm
-    near = _steep(path, options) & path.keep & close
+    near = _arc_nodes(path, spacing_mm, midline, options) & path.keep & close
     if not near.any():
         return None
     start, stop, step = (v / spacing_mm for v in options.arc_search_half_mm)
@@ -879,14 +962,26 @@ def _pooled_edge_pair(features, rows, cols, normals, halves, max_offset_px, step
 def fit_lateral_arc(path: RibPath, features, spacing_mm: float, midline: float, options) -> RibPath:
     """Sets the path's fill half-heights (``fill_half_heights``), the steep nodes (the lateral arc) given
     the half-height measured there (``arc_edge_pair_px``: the rib's thickness edge on, what ``Sr`` measures)
-    instead of the bound ``edge_on_max_half_mm``. The nodes stay where they are (moving them onto the centre
-    found cost Dice on the reference CT). Changes and returns ``path``."""
+    instead of the bound ``edge_on_max_half_mm`` (and a floating rib's lateral end, ``_arc_nodes``). The nodes
+    stay where they are (moving them onto the centre found cost Dice on the reference CT; moving only those
+    near the lateral-most point did not lower the Sr error). Changes and returns ``path``."""
     halves = fill_half_heights(path, spacing_mm, options)
     measured = arc_edge_pair_px(path, features, spacing_mm, midline, options) if options.arc_width_search else None
     if measured is not None:
-        halves = np.where(_steep(path, options), measured[0], halves)
+        halves = np.where(_arc_nodes(path, spacing_mm, midline, options), measured[0], halves)
     path.half_heights_px = halves
     return path
+
+
+def _arc_nodes(path: RibPath, spacing_mm: float, midline: float, options) -> np.ndarray:
+    """Bool per node: given the arc's measured half-height. The steep nodes (``_steep``), and on a floating
+    rib (``meta['floating']``) every node within ``arc_window_mm`` rows of its lateral-most point: ribs 11-12
+    are slim and end in a tip, their end is not the 12-15 mm tall flat side ``flat_min_half_mm`` assumes."""
+    arc = _steep(path, options)
+    if path.meta.get("floating"):
+        lateral = _lateral_index(path, midline, _side_sign(path.name.split("_")[1]))
+        arc = arc | (np.abs(path.rows - path.rows[lateral]) <= options.arc_window_mm / spacing_mm)
+    return arc
 
 
 def _fill(path: RibPath, shape) -> np.ndarray:
@@ -973,9 +1068,73 @@ def _add_anterior_parts(paths: dict, features, spacing_mm, seeds: dict, midline,
             if other != name:
                 occupied |= mask
         sign = _side_sign(key[0])
+        if key[1] >= options.floating_ribs_from:
+            paths[name] = _floating_rib(paths[name], features, spacing_mm, midline, sign, options)
+            masks[name] = _fill(paths[name], shape)
+            continue
         paths[name] = _with_anterior(paths[name], features, *seeds[key], spacing_mm, midline, sign, options,
                                      occupied if options.anterior_occupied else None)
         masks[name] = _fill(paths[name], shape)
+
+
+def _floating_rib(path: RibPath, features, spacing_mm: float, midline: float, sign: int, options) -> RibPath:
+    """A floating rib (from ``floating_ribs_from``: 11, 12) has no anterior part: it ends free at its tip in
+    the abdominal wall, in PA down and out from the spine. Its path ends at its lateral-most point (the
+    polar path's falling part and the anterior branch drew a hook back medially, and the V doubled the run
+    ``Sr`` measures there) and is followed on to the tip (``_extend_tip``); ``fit_lateral_arc`` gives its
+    lateral end the arc's measured half-height (``meta['floating']``). Returns the path."""
+    path.keep[_lateral_index(path, midline, sign) + 1:] = False
+    path.meta["floating"] = True
+    return _extend_tip(path, features, spacing_mm, options) if options.tip_max_mm > 0 else path
+
+
+def _extend_tip(path: RibPath, features, spacing_mm: float, options) -> RibPath:
+    """The path followed on from its last kept node toward a floating rib's tip (the polar path's slope limit
+    keeps it from running out radially): 2 mm steps, each turning by up to ``tip_turn_deg`` (at most
+    ``tip_total_deg`` from the direction of the path's last ``tip_chord_mm``) to the best edge pair
+    (half-heights of ``arc_search_half_mm``), until the response falls below ``tip_fade`` of the kept
+    path's median, the image ends, or ``tip_max_mm``. Returns a new path (or ``path`` if nothing is added)."""
+    kept = np.nonzero(path.keep)[0]
+    if kept.size < 3:
+        return path
+    last = int(kept[-1])
+    points = np.stack([path.rows, path.cols], 1)
+    along = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))]) * spacing_mm
+    back = int(np.searchsorted(along, along[last] - options.tip_chord_mm))
+    chord = points[last] - points[min(back, last - 1)]
+    if np.linalg.norm(chord) == 0:
+        return path
+    chord = chord / np.linalg.norm(chord)
+    reference = float(np.median(path.response[kept]))
+    start, stop, step_h = (v / spacing_mm for v in options.arc_search_half_mm)
+    halves = np.arange(start, stop + 0.5 * step_h, step_h)
+    step = 2.0 / spacing_mm
+    shape = features["detail"].shape
+    current, angle, added = points[last], 0.0, []
+    for _ in range(int(options.tip_max_mm / 2.0)):
+        angles = np.clip(angle + np.deg2rad(np.linspace(-options.tip_turn_deg, options.tip_turn_deg, 5)),
+                         -np.deg2rad(options.tip_total_deg), np.deg2rad(options.tip_total_deg))
+        cos, sin = np.cos(angles), np.sin(angles)
+        dirs = np.stack([cos * chord[0] - sin * chord[1], sin * chord[0] + cos * chord[1]], 1)
+        candidates = current[None, :] + step * dirs
+        normals = np.stack([-dirs[:, 1], dirs[:, 0]], 1)
+        response, half = _edge_pair(features, candidates[:, 0], candidates[:, 1], normals[:, 0], normals[:, 1],
+                                    halves)
+        best = int(np.argmax(response))
+        r, c = candidates[best]
+        if response[best] < options.tip_fade * reference or not (0 <= r <= shape[0] - 1 and 0 <= c <= shape[1] - 1):
+            break
+        added.append((r, c, *normals[best], half[best], response[best]))
+        current, angle = candidates[best], angles[best]
+    if not added:
+        return path
+    rows, cols, normal_row, normal_col, halves_px, responses = (np.array(v) for v in zip(*added))
+    head = slice(0, last + 1)
+    return RibPath(path.name, np.concatenate([path.rows[head], rows]), np.concatenate([path.cols[head], cols]),
+                   np.concatenate([path.normals[head], np.stack([normal_row, normal_col], 1)]),
+                   np.concatenate([path.half_heights_px[head], halves_px]),
+                   np.concatenate([path.response[head], responses]),
+                   np.concatenate([path.keep[head], np.ones(len(rows), bool)]), path.score, dict(path.meta))
 
 
 def segment_ribs(pa: np.ndarray, spacing_mm: float, seeds: dict[str, tuple[float, float]],
@@ -1021,6 +1180,11 @@ def segment_rib_paths(pa, spacing_mm, seeds, lung_mask=None, options=None, progr
     for path in paths.values():
         fit_lateral_arc(path, features, spacing, midline, options)
     masks = {name: _fill(path, pa.shape) for name, path in paths.items()}
+    if options.medial_cut:
+        spine = spine_columns(pa, spacing, midline, lung, options) if options.spine_line else np.full(
+            pa.shape[0], float(midline))
+        masks = {name: cut_medial(mask, name.split("_")[1], spine, options.medial_cut_mm / spacing)
+                 for name, mask in masks.items()}
     report(1.0, "ribs done")
     return masks, paths, midline
 
