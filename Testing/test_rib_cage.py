@@ -12,6 +12,7 @@ from XrayRibLungReconLib.errors import GeometryError, MaskError
 from XrayRibLungReconLib.geometry import ImageFrame
 from XrayRibLungReconLib.lateral_borders import lateral_borders
 from XrayRibLungReconLib.rib_cage import (
+    ROTATION_REFERENCES,
     STEP_NAMES,
     RibCage,
     RibCageOptions,
@@ -287,6 +288,25 @@ def test_rotation_is_estimated_from_the_pa_masks(case, rotated_case):
     left_only = {n: o for n, o in _outlines(masks, measurements).items() if "left" in n}
     none = estimate_rotation(left_only, borders, FRAME)
     assert none.angle_deg == 0.0 and not none.per_rib and "no rib pair" in none.source
+
+
+def test_rotation_from_the_lateral_arcs_survives_missing_anterior_parts(rotated_case):
+    masks, _, measurements, borders = rotated_case
+    outlines = _outlines(masks, measurements)
+    for reference in ROTATION_REFERENCES:  # whole masks: both references see the +8 deg
+        assert 6.0 < estimate_rotation(outlines, borders, FRAME, reference).angle_deg < 10.0, reference
+    cut = {}  # each rib stopped below its lateral-most pixel, as a segmentation that loses the anterior part
+    for name, outline in outlines.items():
+        cut[name] = masks[name].copy()
+        cut[name][outline.outermost_px[0] + 3:] = False
+    cut_measurements = measure_ribs(cut, SPACING)
+    cut_outlines = _outlines(cut, cut_measurements)
+    assert 6.0 < estimate_rotation(cut_outlines, borders, FRAME).angle_deg < 10.0
+    assert estimate_rotation(cut_outlines, borders, FRAME, "anterior_ends").angle_deg < 5.0  # the old one: half
+    with pytest.raises(GeometryError, match="rotation reference"):
+        estimate_rotation(outlines, borders, FRAME, "sternum")
+    with pytest.raises(GeometryError, match="rotation_reference"):
+        RibCageOptions(rotation_reference="sternum")
 
 
 def test_rotated_chest_each_side_gets_its_own_depth(rotated_case):

@@ -46,6 +46,7 @@ ITEMS = {  # beyond-the-paper item: (option, its value beyond the paper, the pap
     "neighbour_arc": ("floating", "neighbour_arc", "scale"),
     "lateral_slope": ("depth", "lateral_slope", "scale"),
     "rotation": ("rotation", "from_pa", "none"),
+    "lateral_arcs": ("rotation_reference", "lateral_arcs", "anterior_ends"),  # the reference before: anterior ends
     "lateral_arc": ("lateral_arc", "arc_length", "column"),
     "spine_ends": ("spine_ends", True, False),
 }

@@ -463,6 +463,10 @@ def voxelize_closed_mesh(mesh, shape, voxel_mm: float) -> np.ndarray:
 
 
 SURFACE_SAMPLE_VOXELS = 0.5  # triangle sampling step of the surface voxelization (voxels)
+CLIP_SURFACE = False  # the clipping mask (pipeline, Slicer logic): lung_mask_volume's ``surface``. The paper fills the
+#   surface voxels too; our lungs' surface already lies outside their support (lungs3d.LEVEL_WITH_LATERAL), so that
+#   shell adds non-lung: from the true 2D inputs (4 settings) precision 84.4-87.0 % -> 86.0-88.5 % without it,
+#   coverage 85.1-90.7 % -> 83.5-89.3 %
 
 
 def surface_voxels(mesh, shape, voxel_mm: float) -> np.ndarray:
