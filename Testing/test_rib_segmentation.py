@@ -19,6 +19,32 @@ MIDLINE = 85.0
 LEVEL = 12.5  # px between consecutive ribs (25 mm)
 
 
+def lung_pair(half_height=55, half_width=30, offset=40, centre_row=75, shape=SHAPE, midline=MIDLINE):
+    """Two elliptic lung fields (px) either side of ``midline``."""
+    rows, cols = np.mgrid[0:shape[0], 0:shape[1]].astype(float)
+    lung = np.zeros(shape, bool)
+    for sign in (1, -1):
+        lung |= ((rows - centre_row) / half_height) ** 2 + ((cols - (midline + sign * offset)) / half_width) ** 2 <= 1
+    return lung
+
+
+def chest_image(lung, spine_col=MIDLINE, spine_half_px=8):
+    """Lung 0.25, body 0.55, spine 0.8 (a column band of ``spine_half_px`` about ``spine_col``)."""
+    image = np.where(lung, 0.25, 0.55)
+    cols = np.arange(lung.shape[1])[None, :]
+    image[np.broadcast_to(np.abs(cols - spine_col) < spine_half_px, lung.shape)] = 0.8
+    return image
+
+
+def disks_along(rows, cols, radius=2.5, shape=SHAPE):
+    """Bool mask: disks of ``radius`` (px, one per point or one for all) centred on the points (rows, cols)."""
+    grid_r, grid_c = np.mgrid[0:shape[0], 0:shape[1]].astype(float)
+    mask = np.zeros(shape, bool)
+    for rr, cc, radius_px in zip(rows, cols, np.broadcast_to(radius, np.shape(rows))):
+        mask |= (grid_r - rr) ** 2 + (grid_c - cc) ** 2 <= radius_px ** 2
+    return mask
+
+
 def rib_arc(number, side):
     """Centreline of a synthetic rib: a C about its medial end, open toward the spine (px)."""
     sign = 1 if side == "left" else -1
@@ -29,19 +55,12 @@ def rib_arc(number, side):
 
 
 def synthetic_pa(noise=0.01, seed=0):
-    rows, cols = np.mgrid[0:SHAPE[0], 0:SHAPE[1]].astype(float)
-    lung = np.zeros(SHAPE, bool)
-    for sign in (1, -1):
-        lung |= ((rows - 75) / 55) ** 2 + ((cols - (MIDLINE + sign * 40)) / 30) ** 2 <= 1
-    image = np.where(lung, 0.25, 0.55)
-    image[np.abs(cols - MIDLINE) < 8] = 0.8  # spine
+    lung = lung_pair()
+    image = chest_image(lung)
     truth = {}
     for side in ("left", "right"):
         for number in (2, 3, 4, 5):
-            r, c = rib_arc(number, side)
-            mask = np.zeros(SHAPE, bool)
-            for rr, cc in zip(r, c):
-                mask |= (rows - rr) ** 2 + (cols - cc) ** 2 <= 2.5 ** 2
+            mask = disks_along(*rib_arc(number, side))
             truth[f"rib_{side}_{number}"] = mask
             image = image + 0.25 * mask
     image = image + np.random.default_rng(seed).normal(0, noise, SHAPE)
@@ -181,22 +200,13 @@ def rib_with_flat_anterior(number, side):
 def test_the_anterior_part_is_followed_medially_from_the_arc():
     """The polar path about the medial end cannot follow a nearly horizontal anterior part leaving a
     low arc (its slope limit; without the branch the anterior recall of ribs 3-4 here is 0)."""
-    rows, cols = np.mgrid[0:SHAPE[0], 0:SHAPE[1]].astype(float)
-    lung = np.zeros(SHAPE, bool)
-    for sign in (1, -1):
-        lung |= ((rows - 75) / 60) ** 2 + ((cols - (MIDLINE + sign * 40)) / 32) ** 2 <= 1
-    image = np.where(lung, 0.25, 0.55)
-    image[np.abs(cols - MIDLINE) < 8] = 0.8
+    lung = lung_pair(half_height=60, half_width=32)
+    image = chest_image(lung)
     anterior, seeds = {}, {}
     for side in ("left", "right"):
         for number in (2, 3, 4, 5):
             (r, c), (ra, ca) = rib_with_flat_anterior(number, side)
-            arc = np.zeros(SHAPE, bool)
-            front = np.zeros(SHAPE, bool)
-            for rr, cc in zip(r, c):
-                arc |= (rows - rr) ** 2 + (cols - cc) ** 2 <= 2.5 ** 2
-            for rr, cc in zip(ra, ca):
-                front |= (rows - rr) ** 2 + (cols - cc) ** 2 <= 2.5 ** 2
+            arc, front = disks_along(r, c), disks_along(ra, ca)
             image = image + 0.25 * (arc | front)
             anterior[f"rib_{side}_{number}"] = front & ~arc
             i = int(np.argmax(np.abs(c - MIDLINE)))
@@ -372,13 +382,9 @@ def shifted_spine_pa(shift_px, numbers=(3, 4, 5), gap_px=16.5):
     """The phantom with its spine and ribs ``shift_px`` to the image's right of the lung fields' midline (as
     the spine of a rotated patient), the ribs' innermost pixels ``gap_px`` from the spine's axis (33 mm at
     2 mm pixels). Returns (image, truth masks, lung, lateral-arc seeds)."""
-    rows, cols = np.mgrid[0:SHAPE[0], 0:SHAPE[1]].astype(float)
     spine = MIDLINE + shift_px
-    lung = np.zeros(SHAPE, bool)
-    for sign in (1, -1):
-        lung |= ((rows - 75) / 55) ** 2 + ((cols - (MIDLINE + sign * 40)) / 30) ** 2 <= 1
-    image = np.where(lung, 0.25, 0.55)
-    image[np.abs(cols - spine) < 8] = 0.8
+    lung = lung_pair()
+    image = chest_image(lung, spine)
     truth, seeds = {}, {}
     phi = np.deg2rad(np.linspace(-90, 35, 400))
     for side, sign in (("left", 1), ("right", -1)):
@@ -386,9 +392,7 @@ def shifted_spine_pa(shift_px, numbers=(3, 4, 5), gap_px=16.5):
         for number in numbers:
             r = 30 + number * LEVEL + 26.0 * np.sin(phi)
             c = spine + sign * (gap_px + 2.5 + reach * np.cos(phi))  # the band's round end: 2.5 px nearer
-            mask = np.zeros(SHAPE, bool)
-            for rr, cc in zip(r, c):
-                mask |= (rows - rr) ** 2 + (cols - cc) ** 2 <= 2.5 ** 2
+            mask = disks_along(r, c)
             truth[f"rib_{side}_{number}"] = mask
             image = image + 0.25 * mask
             i = int(np.argmax(sign * c))
@@ -403,10 +407,8 @@ def test_the_spine_axis_is_found_where_it_is_not_the_lung_fields_midline():
     ends are measured."""
     from XrayRibLungReconLib.rib_segmentation import RibSegmentationOptions, spine_columns
 
-    rows, cols = np.mgrid[0:SHAPE[0], 0:SHAPE[1]].astype(float)
-    lung = np.zeros(SHAPE, bool)
-    for sign in (1, -1):
-        lung |= ((rows - 75) / 55) ** 2 + ((cols - (MIDLINE + sign * 52)) / 24) ** 2 <= 1
+    cols = np.arange(SHAPE[1])[None, :].astype(float)
+    lung = lung_pair(half_width=24, offset=52)
     lung_rows = np.nonzero(lung.any(axis=1))[0]
     for axis in (np.full(SHAPE[0], MIDLINE + 5.0), MIDLINE + 3.0 + 4.0 * np.arange(SHAPE[0]) / SHAPE[0]):
         image = np.where(lung, 0.25, 0.55)
@@ -438,18 +440,12 @@ def long_lower_arc_pa():
     """A lower rib whose lateral arc runs on down and out past the click (the chest widens below; 2 mm
     pixels) and the click on it 32 mm above the arc's lateral-most point (a user clicks where the rib is
     clear of its neighbours). Returns (image, truth mask, lung, seed)."""
-    rows, cols = np.mgrid[0:SHAPE[0], 0:SHAPE[1]].astype(float)
-    lung = np.zeros(SHAPE, bool)
-    for sign in (1, -1):
-        lung |= ((rows - 75) / 60) ** 2 + ((cols - (MIDLINE + sign * 40)) / 32) ** 2 <= 1
-    image = np.where(lung, 0.25, 0.55)
-    image[np.abs(cols - MIDLINE) < 8] = 0.8
+    lung = lung_pair(half_height=60, half_width=32)
+    image = chest_image(lung)
     phi = np.deg2rad(np.linspace(-90, 35, 500))
     out = 1.0 + 0.8 * np.clip((phi + np.deg2rad(20)) / np.deg2rad(55), 0, 1)  # the chest widens below
     r, c = 50.0 + 30.0 * out * np.sin(phi), MIDLINE + 16.5 + 35.0 * out * np.cos(phi)
-    mask = np.zeros(SHAPE, bool)
-    for rr, cc in zip(r, c):
-        mask |= (rows - rr) ** 2 + (cols - cc) ** 2 <= 2.5 ** 2
+    mask = disks_along(r, c)
     image = image + 0.25 * mask + np.random.default_rng(2).normal(0, 0.01, SHAPE)
     lateral = int(np.argmax(c))
     click = int(np.argmin(np.abs(r[:lateral] - (r[lateral] - 16.0))))
@@ -477,19 +473,13 @@ def floating_rib_pa(share):
     """A floating rib 11 (2 mm pixels): from the spine a short rise, then 100 mm down and out to a free,
     tapering tip, with no anterior part; the click ``share`` of the way along. Returns (image, truth, lung,
     seed)."""
-    rows, cols = np.mgrid[0:SHAPE[0], 0:SHAPE[1]].astype(float)
-    lung = np.zeros(SHAPE, bool)
-    for sign in (1, -1):
-        lung |= ((rows - 60) / 45) ** 2 + ((cols - (MIDLINE + sign * 40)) / 32) ** 2 <= 1
-    image = np.where(lung, 0.25, 0.55)
-    image[np.abs(cols - MIDLINE) < 8] = 0.8
+    lung = lung_pair(half_height=45, half_width=32, centre_row=60)
+    image = chest_image(lung)
     t = np.linspace(0, 1, 300)
     heading = np.deg2rad(-20 + 55 * np.clip(t / 0.3, 0, 1))  # 20 deg up, turning to 35 deg down
     r, c = 95 + np.cumsum(np.sin(heading) / 6), MIDLINE + 19 + np.cumsum(np.cos(heading) / 6)
     half = 2.5 * np.clip((1 - t) / 0.2, 0.3, 1)  # the tip tapers
-    mask = np.zeros(SHAPE, bool)
-    for rr, cc, hh in zip(r, c, half):
-        mask |= (rows - rr) ** 2 + (cols - cc) ** 2 <= hh ** 2
+    mask = disks_along(r, c, half)
     image = image + 0.25 * mask + np.random.default_rng(5).normal(0, 0.01, SHAPE)
     k = int(share * len(t))
     return image.astype(np.float32), mask, lung, (float(r[k]), float(c[k]))
