@@ -175,9 +175,11 @@ class LungOptions:
     #   rib cage's estimate), "none" or an angle (degrees, as ``rotation``). Turning the chest by a moves a point at
     #   depth d (mm in front of the cage's mid-depth) by -d sin(a) toward the patient's left in the PA view, so the
     #   anterior wedge and the recess reach that much further medially on one side and less on the other
-    #   (``medial_shift_mm``). Measured on 7 settings (-8..+8 deg, true inputs + lateral field): mean distance
-    #   4.92 -> 4.74 mm, worst (-8 deg) 6.03 -> 5.53 mm; the angle x 1.5 was no better (4.76); following the
-    #   rotation in the depth fractions too (the wedge's, the heart's, the recess's) was worse (-8 deg: 5.62)
+    #   (``medial_shift_mm``). Measured on 7 settings (-8..+8 deg, true inputs + lateral field, the cage's estimate
+    #   then from the anterior ends): mean distance 4.92 -> 4.74 mm, worst (-8 deg) 6.03 -> 5.53 mm; the angle x 1.5
+    #   was no better (4.76); following the rotation in the depth fractions too (the wedge's, the heart's, the
+    #   recess's) was worse (-8 deg: 5.62); the shift taken about 0.3 / 0.7 / 0.85 / 1.0 of the depth instead of the
+    #   middle: 4.79 / 4.64 / 4.67 / 4.76 against 4.66 mm (9 settings), the middle kept as the untuned choice
     rotation: str | float = "none"  # the patient's rotation about the vertical axis, for the lateral field (support
     #   only): "none", "from_cage" (the rib cage's estimate passed to reconstruct_lungs as ``rotation``) or an angle
     #   (degrees, + turns the patient's left side forward, as simulation.SimulationSettings.rotation_deg). The lateral
@@ -819,11 +821,18 @@ def lateral_rows_of(pa_rows: np.ndarray, frame: ImageFrame) -> np.ndarray:
     return out
 
 
+def cage_line_ends(cage: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per grid (i, j): the first and the last k (float, voxels) of the cage on that (S, R) line (k grows to the
+    back); 0 and the last index on lines without the cage."""
+    front = np.argmax(cage, axis=2).astype(np.float32)
+    back = (cage.shape[2] - 1 - np.argmax(cage[:, :, ::-1], axis=2)).astype(np.float32)
+    return front, back
+
+
 def anterior_part(cage: np.ndarray, fraction: float) -> np.ndarray:
     """Bool grid volume: the front ``fraction`` of the cage's depth along each (S, R) line (k grows to the back)."""
     inside = cage.any(axis=2)
-    front = np.argmax(cage, axis=2)
-    back = cage.shape[2] - 1 - np.argmax(cage[:, :, ::-1], axis=2)
+    front, back = cage_line_ends(cage)
     limit = front + fraction * (back - front + 1)
     k = np.arange(cage.shape[2])[None, None, :]
     return inside[:, :, None] & (k >= front[:, :, None]) & (k < limit[:, :, None])
@@ -942,8 +951,7 @@ def medial_shift_mm(cage: np.ndarray, side: str, rotation_deg: float, voxel_mm: 
     ``-d sin(a)`` toward the patient's left. 0.0 (a float) when the angle is 0."""
     if rotation_deg == 0.0:
         return 0.0
-    front = np.argmax(cage, axis=2).astype(np.float32)
-    back = (cage.shape[2] - 1 - np.argmax(cage[:, :, ::-1], axis=2)).astype(np.float32)
+    front, back = cage_line_ends(cage)
     k = np.arange(cage.shape[2], dtype=np.float32)[None, None, :]
     in_front_mm = (0.5 * (front + back)[:, :, None] - k) * voxel_mm
     toward_left = -in_front_mm * math.sin(math.radians(rotation_deg))
@@ -953,8 +961,7 @@ def medial_shift_mm(cage: np.ndarray, side: str, rotation_deg: float, voxel_mm: 
 def depth_fraction(cage: np.ndarray) -> np.ndarray:
     """Float grid volume: each voxel's depth along its (S, R) line through the cage, 0 at the front to 1 at the
     back (k grows to the back); outside the cage's lines the values are meaningless."""
-    front = np.argmax(cage, axis=2).astype(np.float32)
-    back = (cage.shape[2] - 1 - np.argmax(cage[:, :, ::-1], axis=2)).astype(np.float32)
+    front, back = cage_line_ends(cage)
     k = np.arange(cage.shape[2], dtype=np.float32)[None, None, :]
     return (k - front[:, :, None] + 0.5) / (back - front + 1.0)[:, :, None]
 
