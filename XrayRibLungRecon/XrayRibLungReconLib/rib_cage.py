@@ -38,7 +38,7 @@ half-thickness from the measured ``Sr``, height from the PA edges); the rib's ow
 labelled border points ``P<n>`` / ``A<n>`` for its depth; ribs that do not reach the
 front (11-12) built as an arc of their neighbour's template; the anterior rings' depth
 from the rib's slope in the lateral view; the patient's rotation about the vertical axis
-(``estimate_rotation``: the sternum's and the spine's sideways shift on the PA image), so
+(``estimate_rotation``: the spine's sideways shift on the PA image from the centre of the ribs' lateral arcs), so
 that on a rotated chest each side's rib ends get their own depth (a border point ``P<n>`` /
 ``A<n>`` is the extreme of both sides' rib n); rings on the rib's near-vertical lateral
 arc spread along its PA centreline, each as tall as the rib is wide there (``ring_edges``); ribs meeting
@@ -93,6 +93,9 @@ class RibCageOptions:
     take the same border points) or ``"from_pa"`` (beyond: estimated by ``estimate_rotation``; each side's
     ends then get their own depth, see ``fit_depth_to_borders``), or a number (degrees, + turns the
     patient's left side toward the front, as ``simulation.SimulationSettings.rotation_deg``).
+    ``rotation_reference``: what ``estimate_rotation`` measures the spine's shift against, ``"lateral_arcs"``
+    (the ribs' lateral-most points, the default) or ``"anterior_ends"`` (the sternum, between the ribs' anterior
+    ends: lost where a segmentation misses the anterior parts).
     ``lateral_arc``: where a ring on the rib's near-vertical lateral arc meets the PA mask: ``"column"``
     (the centreline's crossing of the ring's column nearest the previous ring) or ``"arc_length"``
     (beyond: spread evenly along the centreline across the lateral arc, see ``ring_edges``).
