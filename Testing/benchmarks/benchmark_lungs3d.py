@@ -1,6 +1,6 @@
 """Benchmark of the 3D lungs (method.md section 5): per case, per input and per stage.
 
-    OMP_NUM_THREADS=1 python Testing/benchmarks/benchmark_lungs3d.py [--quick]
+    OMP_NUM_THREADS=1 python Testing/benchmarks/benchmark_lungs3d.py [--quick | --held-out]
 
 Cases are simulated radiographs of the reference CT (spacing mm, rotation deg, noise).
 Inputs per case:
@@ -35,6 +35,9 @@ comes from (``distance_by_region``: height x medial/lateral, mean mm and share).
 the Boolean engines (manifold3d vs VTK: time, success, watertight result, Dice), the
 refinement reduction sweep that sets the default (the reduction with the best mean Dice over
 all cases and support inputs), and the slider update time (decimation + Loop subdivision, both lungs, median of 15).
+
+``--held-out`` runs only the default (``support/field+lat``, true inputs) on settings no default was chosen on
+(``HELD_OUT``, up to +-10 deg) and prints their scores against the issue's targets.
 """
 
 import argparse
@@ -56,6 +59,7 @@ from XrayRibLungReconLib.simulation import SimulationSettings, load_reference_ct
 
 CASES = [(1.0, 0.0, 0.0), (1.4, 5.0, 0.02), (0.7, -5.0, 0.0), (1.0, -8.0, 0.02)]  # the last not used for defaults
 QUICK = [(1.0, 0.0, 0.0)]
+HELD_OUT = [(0.7, 0.0, 0.0), (1.4, -5.0, 0.0), (1.0, 8.0, 0.0), (0.9, 10.0, 0.0), (1.2, -10.0, 0.01)]
 REDUCTIONS = (0.0, 0.5, 0.7, 0.8, 0.9, 0.95)
 PREVIOUS = {"method": "support", "anterior_medial_mm": 0.0, "pa_rays_below_dome": False,
             "surface_level": 0.5}  # the support's defaults before the anterior wedge, dome-free rays and level
@@ -202,12 +206,38 @@ class Printing(list):
         super().append(line)
 
 
+def held_out(ct) -> None:
+    """The default lung stage from the true inputs (PA and lateral fields, rib stage on the true rib masks and
+    points) on ``HELD_OUT``, against the issue's targets."""
+    print(f"{'case':>16} {'dice':>6} {'msd':>6} {'hd95':>6} {'vol%':>7}  rotation estimate", flush=True)
+    worst = {"dice": 1.0, "msd": 0.0, "vol_err": 0.0}
+    for spacing, rotation, noise in HELD_OUT:
+        sim = simulate(ct, SimulationSettings(spacing_mm=spacing, rotation_deg=rotation, noise=noise))
+        cage = rib_stage(sim, sim.rib_masks)
+        models = lungs3d.reconstruct_lungs(sim.truth_masks["lung_mask_pa"], cage.all_interior_points(), sim.frame,
+                                           lateral_lung_mask=sim.truth_masks["lung_mask_lateral"],
+                                           rotation=cage.rotation)
+        s = lung_scores(models.meshes, sim)
+        print(f"{spacing:g}mm {rotation:+g}deg n{noise:g}".rjust(16)
+              + f" {s['dice']:6.3f} {s['msd']:6.2f} {s['hd95']:6.1f} {s['vol_err']:+7.1f}  "
+              f"{cage.rotation.angle_deg:+.1f} deg", flush=True)
+        worst = {"dice": min(worst["dice"], s["dice"]), "msd": max(worst["msd"], s["msd"]),
+                 "vol_err": max(worst["vol_err"], abs(s["vol_err"]))}
+    print(f"worst: dice {worst['dice']:.3f} (target >= 0.80), mean distance {worst['msd']:.2f} mm (target <= 5), "
+          f"volume error {worst['vol_err']:.1f} % (target <= 15)")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="one case")
+    mode = parser.add_mutually_exclusive_group()
+    mode.add_argument("--quick", action="store_true", help="one case")
+    mode.add_argument("--held-out", action="store_true", help="the default on the held-out settings only")
     args = parser.parse_args()
     faulthandler.enable()  # VTK's Boolean filter can crash: say where
     ct = load_reference_ct()
+    if args.held_out:
+        held_out(ct)
+        return
     options = lungs3d.LungOptions()
     print(f"defaults: method {options.method}, engine {options.engine}, reduction {options.reduction}, "
           f"subdivisions {options.subdivisions}, voxel {options.voxel_mm} mm, manifold3d "
