@@ -288,6 +288,18 @@ def test_anterior_wedge_reaches_further_medially_on_the_side_turned_forward():
     assert lungs3d.LungOptions().prior_rotation == "from_cage"
 
 
+def test_paravertebral_band_follows_the_rotation_on_both_sides():
+    def left_lung(angle):
+        options = lungs3d.LungOptions(prior_rotation=angle)
+        return _mask_of(lungs3d.reconstruct_lungs(two_lung_mask(), cage_points(), FRAME, options=options), "left")
+
+    straight, turned, other_way = left_lung(0.0), left_lung(-10.0), left_lung(10.0)
+    # the left field's medial edge is column 70 in row 50; at -10 deg the back of the chest (k 85, 70 mm behind
+    # the cage's middle) moves about 12 mm toward the patient's right, medially for the left lung
+    assert turned[50, 66, 85] and not straight[50, 66, 85] and not other_way[50, 66, 85]
+    assert not turned[50, 66, 20]  # not in front
+
+
 def test_posterior_recess_reaches_below_the_lateral_fields_bottom():
     lateral = lateral_box((10, 60), (5, 95))  # the lateral field ends above the PA fields' bottom (row 65)
     on = lungs3d.reconstruct_lungs(two_lung_mask(), cage_points(), FRAME, lateral_lung_mask=lateral)

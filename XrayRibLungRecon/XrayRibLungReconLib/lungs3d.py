@@ -30,9 +30,10 @@ own rays: such a ray meets no organ below the diaphragm, while the lateral field
 the higher dome of the two, so the lung beside the dome (the costophrenic recesses) lies below
 it -- and widens the drawn field medially in front, by 25 mm at the front of the cage tapering
 to 0 at 35 % of its depth (the anterior junction, where the lungs reach toward the midline in
-front of the mediastinum's widest part; cut by the lateral field, so only with one). The wedge and the
-recess follow the patient's rotation estimated from the rib cage (a turned chest moves the midline in front of
-the mediastinum sideways in the PA view, ``medial_shift_mm``), and with a lateral field the posterior recess also
+front of the mediastinum's widest part; cut by the lateral field, so only with one). The wedge, the
+recess and the paravertebral band follow the patient's rotation estimated from the rib cage (a turned chest moves
+the midline in front of and behind the mediastinum sideways in the PA view, ``medial_shift_mm``; the band then also
+on the left, whose back the turn may move behind the spine), and with a lateral field the posterior recess also
 reaches below the lateral field's bottom, down to the lung's own PA field bottom (the lateral field ends at the
 higher dome, the lung behind the lower one lies below it). The
 voxels of the support inside the cage hull (``voxel_mm`` grid) are meshed by marching cubes after ``smoothing_mm`` of
@@ -140,8 +141,10 @@ class LungOptions:
     #   this front fraction of the cage depth: the heart sits anteriorly, lung lies behind it
     heart_sides: tuple = ("left",)  # lungs with a cardiac notch (carving the right lung was measured worse)
     posterior_medial_mm: float = 10.0  # the field widened toward the spine over the back half of the depth (the
-    #   paravertebral lung hidden behind the mediastinum in the PA view)
-    posterior_medial_sides: tuple = ("right",)  # the left lung's notch fill already reaches behind the heart
+    #   paravertebral lung hidden behind the mediastinum in the PA view), moved by the rotation (``prior_rotation``);
+    #   0 turns the band off on both sides
+    posterior_medial_sides: tuple = ("right",)  # the left lung's notch fill already reaches behind the heart (the
+    #   other side gets only the rotation's part)
     posterior_down_fraction: float = 0.4  # the columns continue below the field over this back fraction of the
     #   depth (the posterior costophrenic recess lies below the dome, the anterior one does not)
     bottom_margin_mm: float | None = 15.0  # ... down to this far below the lung's own field bottom (None: no limit)
@@ -179,7 +182,9 @@ class LungOptions:
     #   then from the anterior ends): mean distance 4.92 -> 4.74 mm, worst (-8 deg) 6.03 -> 5.53 mm; the angle x 1.5
     #   was no better (4.76); following the rotation in the depth fractions too (the wedge's, the heart's, the
     #   recess's) was worse (-8 deg: 5.62); the shift taken about 0.3 / 0.7 / 0.85 / 1.0 of the depth instead of the
-    #   middle: 4.79 / 4.64 / 4.67 / 4.76 against 4.66 mm (9 settings), the middle kept as the untuned choice
+    #   middle: 4.79 / 4.64 / 4.67 / 4.76 against 4.66 mm (9 settings), the middle kept as the untuned choice. The
+    #   paravertebral band following it too (on both sides): 4.61 -> 4.55 mm (9 settings, lateral-arcs estimate), -10
+    #   deg 5.16 -> 5.05; a left recess moved the same way added nothing
     rotation: str | float = "none"  # the patient's rotation about the vertical axis, for the lateral field (support
     #   only): "none", "from_cage" (the rib cage's estimate passed to reconstruct_lungs as ``rotation``) or an angle
     #   (degrees, + turns the patient's left side forward, as simulation.SimulationSettings.rotation_deg). The lateral
@@ -1016,23 +1021,15 @@ def medial_recess(region: np.ndarray, side: str, frame: ImageFrame, grid: WorkGr
     return medial_widening(region, side, frame, grid, cage, allowed, shift_mm)
 
 
-def _posterior_medial_band(region: np.ndarray, side: str, frame: ImageFrame, grid: WorkGrid, options: LungOptions,
-                           cage: np.ndarray, lateral_grid: np.ndarray | None) -> np.ndarray:
-    """Bool grid volume: the PA region widened medially by ``posterior_medial_mm`` over the back half of
-    the cage depth (cut by the lateral field, on the grid's (S, A), when given) -- the lung reaching behind the
-    mediastinum to the spine's side, hidden in the PA view."""
-    pa = mask_on_grid(region, frame, grid, "pa")
-    steps = int(round(options.posterior_medial_mm / grid.voxel_mm))
-    wide = pa.copy()
-    for n in range(1, steps + 1):  # medial: smaller j for the left lung (at larger j), larger j for the right
-        if side == "left":
-            wide[:, :-n] |= pa[:, n:]
-        else:
-            wide[:, n:] |= pa[:, :-n]
-    band = np.broadcast_to(wide[:, :, None], grid.shape) & ~anterior_part(cage, 0.5)
-    if lateral_grid is not None:
-        band &= lateral_grid[:, None, :]
-    return band
+def posterior_medial_band(region: np.ndarray, side: str, frame: ImageFrame, grid: WorkGrid, cage: np.ndarray,
+                          reach_mm: float, shift_mm: np.ndarray | float = 0.0) -> np.ndarray:
+    """Bool grid volume: the PA region (px) widened medially by ``reach_mm`` over the back half of the cage depth,
+    moved by ``shift_mm`` (``medial_shift_mm``, the patient's rotation; unlike the wedge and the recess also where
+    ``reach_mm`` is 0: the side whose back the turn moves medially hides lung behind the spine too) -- the lung
+    reaching behind the mediastinum to the spine's side, hidden in the PA view."""
+    back_half = cage & ~anterior_part(cage, 0.5)
+    allowed = np.where(back_half, np.maximum(reach_mm + shift_mm, 0.0), 0.0)
+    return medial_widening(region, side, frame, grid, cage, allowed)
 
 
 def lung_support_meshes(fields: dict[str, np.ndarray], hull: vtkPolyData, frame: ImageFrame, options: LungOptions,
@@ -1043,8 +1040,8 @@ def lung_support_meshes(fields: dict[str, np.ndarray], hull: vtkPolyData, frame:
     below the field only the back ``posterior_down_fraction`` of the depth, to ``bottom_margin_mm`` below
     the lung's own field (the posterior recess; with ``recess_below_dome`` also below the lateral field's bottom);
     the heart's notch carved over the front ``heart_depth_fraction``; the paravertebral band
-    ``posterior_medial_mm`` behind the mediastinum; the anterior wedge ``anterior_medial_mm`` and the recess
-    ``recess_medial_mm``, both following the patient's rotation ``prior_rotation_deg``; with ``pa_rays_below_dome``
+    ``posterior_medial_mm`` behind the mediastinum, the anterior wedge ``anterior_medial_mm`` and the recess
+    ``recess_medial_mm``, all following the patient's rotation ``prior_rotation_deg``; with ``pa_rays_below_dome``
     the drawn field's rays bounded by the lateral field in front, behind and above only.
     With ``posterior_down_fraction`` 0 and a lateral field every column continues to the image bottom.
     ``rotation_deg``: the patient's rotation; each lung takes its part of the lateral field
@@ -1082,7 +1079,7 @@ def lung_support_meshes(fields: dict[str, np.ndarray], hull: vtkPolyData, frame:
     for side in SIDES:
         support = supports[side]
         lateral_grid = None if lateral is None else mask_on_grid(lateral[side], frame, grid, "lat")
-        shift = medial_shift_mm(cage, side, prior_rotation_deg, grid.voxel_mm) if depths is not None else 0.0
+        shift = medial_shift_mm(cage, side, prior_rotation_deg, grid.voxel_mm)
         if lateral_down is not None and options.pa_rays_below_dome:
             down = mask_on_grid(lateral_down[side], frame, grid, "lat")
             support |= mask_on_grid(fields[side], frame, grid, "pa")[:, :, None] & down[:, None, :]
@@ -1097,8 +1094,10 @@ def lung_support_meshes(fields: dict[str, np.ndarray], hull: vtkPolyData, frame:
             recess = medial_recess(fields[side], side, frame, grid, cage, options.recess_medial_mm,
                                    options.recess_depth, depths, shift)
             support |= recess if lateral_grid is None else recess & lateral_grid[:, None, :]
-        if options.posterior_medial_mm > 0 and side in options.posterior_medial_sides:
-            support |= _posterior_medial_band(regions[side], side, frame, grid, options, cage, lateral_grid)
+        reach = options.posterior_medial_mm if side in options.posterior_medial_sides else 0.0
+        if reach > 0 or (options.posterior_medial_mm > 0 and prior_rotation_deg != 0.0):
+            band = posterior_medial_band(regions[side], side, frame, grid, cage, reach, shift)
+            support |= band if lateral_grid is None else band & lateral_grid[:, None, :]
         lung = _largest_filled(support & cage)
         if not lung.any():
             raise GeometryError(f"no {side} lung inside the rib cage and the lung field: do they overlap?")
