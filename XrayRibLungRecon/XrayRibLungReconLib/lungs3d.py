@@ -123,7 +123,7 @@ class LungOptions:
     engine: str = "manifold"  # Boolean engine: "manifold" or "vtk" (falls back to vtk without manifold3d)
     # quadric decimation reduction (0..1 of the evened mesh's triangles): the largest reduction within 0.001
     # of the best mean Dice in the sweep of benchmark_lungs3d.py (4 cases x 2 support inputs, reference CT,
-    # with the anatomical priors: 0.0/0.5/0.7/0.8/0.9/0.95 -> 0.8500/0.8502/0.8505/0.8508/0.8505/0.8455) that does
+    # with the anatomical priors: 0.0/0.5/0.7/0.8/0.9/0.95 -> 0.8509/0.8511/0.8514/0.8516/0.8514/0.8462) that does
     # not move the surface: 0.9 is within 0.001 Dice but raised the mean distance by 0.02-0.11 mm on 9 settings
     reduction: float = 0.8
     subdivisions: int = 1  # Loop subdivision passes
