@@ -419,6 +419,19 @@ def test_the_spine_axis_is_found_where_it_is_not_the_lung_fields_midline():
         assert np.abs(found[lung_rows] - axis[lung_rows]).max() * SPACING <= 2.0
 
 
+def test_the_spine_axis_is_not_extrapolated_beyond_its_search_range():
+    from XrayRibLungReconLib.rib_segmentation import RibSegmentationOptions, spine_columns
+
+    lung = lung_pair(half_height=20, half_width=24, offset=52)  # lung rows 55..95 only
+    axis = MIDLINE + 0.5 * (np.arange(SHAPE[0]) - 75)  # a steep tilt: 10 px either way over the lung rows
+    image = chest_image(lung, axis[:, None])
+    image = image + np.random.default_rng(6).normal(0, 0.01, SHAPE)
+    options = RibSegmentationOptions()
+    found = spine_columns(image.astype(np.float32), SPACING, MIDLINE, lung, options)
+    assert np.abs(found - MIDLINE).max() <= options.spine_search_mm / SPACING + 1e-9  # rows 0 and 149: 37 px off
+    assert np.abs(found[60:90] - axis[60:90]).max() * SPACING <= 3.0
+
+
 def test_rib_radius_from_masks_ending_at_the_spine():
     """The ribs' medial ends sit on the spine (not on the lung fields' midline, which a rotated patient's
     spine is off) and the mask stops ``medial_cut_mm`` from its axis: R (``measure_ribs``) is within 5 % of

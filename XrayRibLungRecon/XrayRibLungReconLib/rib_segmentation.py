@@ -259,7 +259,8 @@ def spine_columns(pa: np.ndarray, spacing_mm: float, midline: float, lung_mask: 
     """The spine's axis as a column (px) per image row: the mirror-symmetry axes of the image's row bands
     (``spine_band_mm`` tall, every half band, over the lung fields' rows; without a lung mask over 15-85 %
     of the height) over ``spine_half_width_mm`` either side (the vertebra with the rib heads and
-    transverse processes), fitted by a straight line with outliers dropped. The ribs' medial ends sit on
+    transverse processes), fitted by a straight line with outliers dropped (and kept within ``spine_search_mm`` of
+    the midline where it is extrapolated). The ribs' medial ends sit on
     the spine, which in a rotated patient (the spine lies behind the body's axis) or a tilted one is off
     the lung fields' midline by up to 15 mm."""
     image = normalized_image(pa)
@@ -286,7 +287,8 @@ def spine_columns(pa: np.ndarray, spacing_mm: float, midline: float, lung_mask: 
         if inlier.sum() < 3:
             break
         fit = np.polyfit(centres[inlier], axes[inlier], 1)
-    return np.polyval(fit, np.arange(height, dtype=float))
+    search = options.spine_search_mm / spacing_mm  # rows beyond the fitted bands: no further than any band may lie
+    return np.clip(np.polyval(fit, np.arange(height, dtype=float)), midline - search, midline + search)
 
 
 def cut_medial(mask: np.ndarray, side: str, spine_cols: np.ndarray, gap_px: float) -> np.ndarray:
