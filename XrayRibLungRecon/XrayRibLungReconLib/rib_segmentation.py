@@ -92,6 +92,7 @@ from scipy import ndimage
 from .errors import GeometryError, InputImageError, MaskError
 from .geometry import check_spacing
 from .radiograph import normalized_pixels
+from .ribs import parse_rib_name, rib_name
 
 SEED_LABEL = re.compile(r"^([LR])(\d+)$")
 NUMBER_OF_RIBS = 12
@@ -813,7 +814,7 @@ def anterior_angles_deg(name: str, options) -> tuple[float, float]:
     part: ``anterior_angle_deg``, but at least ``lower_rib_min_angle_deg`` from rib ``lower_rib_from``
     on (the lower ribs run steeply down to the costal margin)."""
     low, high = options.anterior_angle_deg
-    if int(name.rsplit("_", 1)[1]) >= options.lower_rib_from:
+    if parse_rib_name(name)[1] >= options.lower_rib_from:
         low = max(low, options.lower_rib_min_angle_deg)
     return float(low), float(high)
 
@@ -870,14 +871,9 @@ def _with_anterior(path: RibPath, features, seed, on_arc, spacing_mm, midline, s
         path.keep[best_i + 1:] = False
         return path
     rows, cols, normals, halves, responses = branch
-    keep = np.concatenate([path.keep[: best_i + 1], np.ones(len(rows) - 1, bool)])
     window = max(1, int(options.height_smoothing) | 1)
     halves = ndimage.median_filter(halves, size=window, mode="nearest")
-    out = RibPath(path.name, np.concatenate([path.rows[: best_i + 1], rows[1:]]),
-                  np.concatenate([path.cols[: best_i + 1], cols[1:]]),
-                  np.concatenate([path.normals[: best_i + 1], normals[1:]]),
-                  np.concatenate([path.half_heights_px[: best_i + 1], halves[1:]]),
-                  np.concatenate([path.response[: best_i + 1], responses[1:]]), keep, path.score, dict(path.meta))
+    out = _with_nodes(path, best_i, rows[1:], cols[1:], normals[1:], halves[1:], responses[1:])
     out.meta["anterior_from"] = best_i
     return out
 
@@ -927,20 +923,25 @@ def arc_edge_pair_px(path: RibPath, features, spacing_mm: float, midline: float,
     set ``arc_search_half_mm``, centre up to ``arc_offset_mm`` off the path) with the best mean
     response; the half-height clipped to ``arc_min_half_mm``-``edge_on_max_half_mm`` (a rib's
     thickness, edge on). ``None`` if there is no such node or no edge pair."""
-    sign = _side_sign(path.name.split("_")[1])
+    sign = _side_sign(parse_rib_name(path.name)[0])
     lateral = _lateral_index(path, midline, sign)
     close = np.abs(path.rows - path.rows[lateral]) <= options.arc_window_mm / spacing_mm
     near = _arc_nodes(path, spacing_mm, midline, options) & path.keep & close
     if not near.any():
         return None
-    start, stop, step = (v / spacing_mm for v in options.arc_search_half_mm)
-    halves = np.arange(start, stop + 0.5 * step, step)
+    halves, step = _arc_search_halves_px(spacing_mm, options)
     best = _pooled_edge_pair(features, path.rows[near], path.cols[near], path.normals[near], halves,
                              options.arc_offset_mm / spacing_mm, step)
     if best is None:
         return None
     low, high = options.arc_min_half_mm / spacing_mm, options.edge_on_max_half_mm / spacing_mm
     return float(np.clip(best[0], low, high)), best[1]
+
+
+def _arc_search_halves_px(spacing_mm: float, options) -> tuple[np.ndarray, float]:
+    """The fine half-heights (px) ``arc_search_half_mm`` (from, to, step) tries on the arc, and their step."""
+    start, stop, step = (v / spacing_mm for v in options.arc_search_half_mm)
+    return np.arange(start, stop + 0.5 * step, step), step
 
 
 def _pooled_edge_pair(features, rows, cols, normals, halves, max_offset_px, step):
@@ -981,7 +982,7 @@ def _arc_nodes(path: RibPath, spacing_mm: float, midline: float, options) -> np.
     are slim and end in a tip, their end is not the 12-15 mm tall flat side ``flat_min_half_mm`` assumes."""
     arc = _steep(path, options)
     if path.meta.get("floating"):
-        lateral = _lateral_index(path, midline, _side_sign(path.name.split("_")[1]))
+        lateral = _lateral_index(path, midline, _side_sign(parse_rib_name(path.name)[0]))
         arc = arc | (np.abs(path.rows - path.rows[lateral]) <= options.arc_window_mm / spacing_mm)
     return arc
 
@@ -1011,8 +1012,7 @@ def _fill(path: RibPath, shape) -> np.ndarray:
 
 def _finish(candidate: _RibCandidate, start_j: int, spacing_mm, midline, options) -> RibPath:
     path = _trace(candidate.problem, candidate.nxt, candidate.nxt_phase, start_j)
-    side, number = candidate.key
-    path.name = f"rib_{side}_{number}"
+    path.name = rib_name(*candidate.key)
     path.score = float(candidate.start_value[start_j])
     window = max(1, int(options.height_smoothing) | 1)
     path.half_heights_px = ndimage.median_filter(path.half_heights_px, size=window, mode="nearest")
@@ -1064,18 +1064,19 @@ def _add_anterior_parts(paths: dict, features, spacing_mm, seeds: dict, midline,
     shape = features["detail"].shape
     masks = {name: _fill(path, shape) for name, path in paths.items()}
     for key in sorted(seeds, key=lambda key: -key[1]):
-        name = f"rib_{key[0]}_{key[1]}"
-        occupied = np.zeros(shape, bool)
-        for other, mask in masks.items():
-            if other != name:
-                occupied |= mask
+        name = rib_name(*key)
         sign = _side_sign(key[0])
         if key[1] >= options.floating_ribs_from:
             paths[name] = _floating_rib(paths[name], features, spacing_mm, midline, sign, options)
-            masks[name] = _fill(paths[name], shape)
-            continue
-        paths[name] = _with_anterior(paths[name], features, *seeds[key], spacing_mm, midline, sign, options,
-                                     occupied if options.anterior_occupied else None)
+        else:
+            occupied = None
+            if options.anterior_occupied:
+                occupied = np.zeros(shape, bool)
+                for other, mask in masks.items():
+                    if other != name:
+                        occupied |= mask
+            paths[name] = _with_anterior(paths[name], features, *seeds[key], spacing_mm, midline, sign, options,
+                                         occupied)
         masks[name] = _fill(paths[name], shape)
 
 
@@ -1108,8 +1109,7 @@ def _extend_tip(path: RibPath, features, spacing_mm: float, options) -> RibPath:
         return path
     chord = chord / np.linalg.norm(chord)
     reference = float(np.median(path.response[kept]))
-    start, stop, step_h = (v / spacing_mm for v in options.arc_search_half_mm)
-    halves = np.arange(start, stop + 0.5 * step_h, step_h)
+    halves, _ = _arc_search_halves_px(spacing_mm, options)
     step = 2.0 / spacing_mm
     shape = features["detail"].shape
     current, angle, added = points[last], 0.0, []
@@ -1131,9 +1131,14 @@ def _extend_tip(path: RibPath, features, spacing_mm: float, options) -> RibPath:
     if not added:
         return path
     rows, cols, normal_row, normal_col, halves_px, responses = (np.array(v) for v in zip(*added))
+    return _with_nodes(path, last, rows, cols, np.stack([normal_row, normal_col], 1), halves_px, responses)
+
+
+def _with_nodes(path: RibPath, last: int, rows, cols, normals, halves_px, responses) -> RibPath:
+    """A new path: ``path``'s nodes up to ``last`` (their keep flags as they are), then the given nodes, kept."""
     head = slice(0, last + 1)
     return RibPath(path.name, np.concatenate([path.rows[head], rows]), np.concatenate([path.cols[head], cols]),
-                   np.concatenate([path.normals[head], np.stack([normal_row, normal_col], 1)]),
+                   np.concatenate([path.normals[head], normals]),
                    np.concatenate([path.half_heights_px[head], halves_px]),
                    np.concatenate([path.response[head], responses]),
                    np.concatenate([path.keep[head], np.ones(len(rows), bool)]), path.score, dict(path.meta))
@@ -1185,7 +1190,7 @@ def segment_rib_paths(pa, spacing_mm, seeds, lung_mask=None, options=None, progr
     if options.medial_cut:
         spine = spine_columns(pa, spacing, midline, lung, options) if options.spine_line else np.full(
             pa.shape[0], float(midline))
-        masks = {name: cut_medial(mask, name.split("_")[1], spine, options.medial_cut_mm / spacing)
+        masks = {name: cut_medial(mask, parse_rib_name(name)[0], spine, options.medial_cut_mm / spacing)
                  for name, mask in masks.items()}
     report(1.0, "ribs done")
     return masks, paths, midline
