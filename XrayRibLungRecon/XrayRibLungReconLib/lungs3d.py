@@ -1032,6 +1032,12 @@ def posterior_medial_band(region: np.ndarray, side: str, frame: ImageFrame, grid
     return medial_widening(region, side, frame, grid, cage, allowed)
 
 
+def _within_lateral(volume: np.ndarray, lateral_grid: np.ndarray | None) -> np.ndarray:
+    """Bool grid ``volume`` cut by a lateral field on the grid's (S, A) (``mask_on_grid``), extruded along R; as it
+    is without one."""
+    return volume if lateral_grid is None else volume & lateral_grid[:, None, :]
+
+
 def lung_support_meshes(fields: dict[str, np.ndarray], hull: vtkPolyData, frame: ImageFrame, options: LungOptions,
                         lateral_lung_mask: np.ndarray | None = None, rotation_deg: float = 0.0,
                         prior_rotation_deg: float = 0.0) -> dict[str, vtkPolyData]:
@@ -1088,16 +1094,17 @@ def lung_support_meshes(fields: dict[str, np.ndarray], hull: vtkPolyData, frame:
             notch = hull_region & ~medial_as_drawn(fields[side], hull_region, side)
             support &= ~(_extrude_pa(notch, frame, grid) & front)
         if wedge_on:
-            support |= anterior_medial_wedge(fields[side], side, frame, grid, cage, options.anterior_medial_mm,
-                                             options.anterior_medial_fraction, depths, shift) & lateral_grid[:, None, :]
+            support |= _within_lateral(anterior_medial_wedge(fields[side], side, frame, grid, cage,
+                                                             options.anterior_medial_mm,
+                                                             options.anterior_medial_fraction, depths, shift),
+                                       lateral_grid)
         if options.recess_medial_mm > 0 and side in options.recess_sides:
-            recess = medial_recess(fields[side], side, frame, grid, cage, options.recess_medial_mm,
-                                   options.recess_depth, depths, shift)
-            support |= recess if lateral_grid is None else recess & lateral_grid[:, None, :]
+            support |= _within_lateral(medial_recess(fields[side], side, frame, grid, cage, options.recess_medial_mm,
+                                                     options.recess_depth, depths, shift), lateral_grid)
         reach = options.posterior_medial_mm if side in options.posterior_medial_sides else 0.0
         if reach > 0 or (options.posterior_medial_mm > 0 and prior_rotation_deg != 0.0):
-            band = posterior_medial_band(regions[side], side, frame, grid, cage, reach, shift)
-            support |= band if lateral_grid is None else band & lateral_grid[:, None, :]
+            support |= _within_lateral(posterior_medial_band(regions[side], side, frame, grid, cage, reach, shift),
+                                       lateral_grid)
         lung = _largest_filled(support & cage)
         if not lung.any():
             raise GeometryError(f"no {side} lung inside the rib cage and the lung field: do they overlap?")
