@@ -26,3 +26,17 @@ def test_inverted_or_mirrored_images_are_warned_about(tmp_path, view, name, chan
     assert ("inverted" in warnings[0]) or ("mirrored" in warnings[0])
     # saying so (--invert / --flip-lateral) silences the check
     assert load_radiograph(tmp_path / "changed.nrrd", view, invert=True, flip_columns=True).warnings == []
+
+
+def test_failure_on_an_inverted_image_names_the_likely_cause(tmp_path, capsys):
+    from XrayRibLungReconLib.cli import main
+
+    radiograph = load_radiograph(SAMPLE / "XrayRibLungRecon-PA.nrrd", PA)
+    radiograph.pixels = radiograph.pixels.max() - radiograph.pixels
+    save_radiograph(tmp_path / "inverted.nrrd", radiograph)
+    assert main(["--quiet", "segment-lungs", str(tmp_path / "inverted.nrrd"), "--out", str(tmp_path / "out")]) == 2
+    error = capsys.readouterr().err.strip().splitlines()[-1]
+    assert error.startswith("error: ") and "likely cause: PA image inverted.nrrd looks inverted" in error
+    # the same file said to be inverted segments
+    assert main(["--quiet", "segment-lungs", str(tmp_path / "inverted.nrrd"), "--invert",
+                 "--out", str(tmp_path / "out")]) == 0

@@ -6,6 +6,7 @@ Exit codes: 0 success, 2 bad input (one line naming the problem), 1 internal fai
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import sys
@@ -89,6 +90,20 @@ def load_pair(args):
     return pa, lateral, frame
 
 
+@contextlib.contextmanager
+def naming_appearance(*radiographs):
+    """A failure on images that look inverted or mirrored names that as the likely cause."""
+    from .radiograph import appearance_warnings
+
+    try:
+        yield
+    except XrayReconError as exc:
+        doubts = [message for radiograph in radiographs for message in appearance_warnings(radiograph)]
+        if doubts:
+            exc.args = (f"{exc} (likely cause: {'; '.join(doubts)})",)
+        raise
+
+
 def run_segment_lungs(args) -> int:
     """PA lung fields: ``lung_mask_pa.png`` (0/255), ``lung_labels_pa.png`` (1 left, 2 right),
     ``lung_contours.json`` (discretized vertices in pixels and mm)."""
@@ -100,7 +115,8 @@ def run_segment_lungs(args) -> int:
     pa = pa.resampled(min(pa.spacing_mm))
     progress = Progress("segment-lungs", args.quiet)
     try:
-        result = segment_lung_fields(pa, LungFieldParameters(rbar_mm=args.rbar), progress)
+        with naming_appearance(pa):
+            result = segment_lung_fields(pa, LungFieldParameters(rbar_mm=args.rbar), progress)
     finally:
         progress.close()
     out = Path(args.out)
@@ -220,7 +236,8 @@ def reconstruct_case(args, out: Path):
     inputs, options = _inputs_and_options(args)
     progress = Progress("reconstruct", args.quiet)
     try:
-        result = reconstruct(pa, lateral, inputs, options, progress, log=logger.debug)
+        with naming_appearance(pa, lateral):
+            result = reconstruct(pa, lateral, inputs, options, progress, log=logger.debug)
     finally:
         progress.close()
     write_reconstruction(result, out)
