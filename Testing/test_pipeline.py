@@ -244,6 +244,9 @@ def test_validate_scores_every_stage_against_the_ct(reference_ct, tmp_path, caps
     assert 0.9 < metrics["lung fields (PA)"]["scores"]["accuracy"] <= 1.0
     assert 0.5 < metrics["lungs (3D)"]["scores"]["dice"] <= 1.0  # far from a box or a speck
     assert metrics["rib cage (3D)"]["scores"]["ribs_scored"] >= 10
+    # end to end, only the targets the stage issues set end to end are shown
+    assert metrics["rib cage (3D)"]["targets"] == {}
+    assert metrics["lungs (3D)"]["targets"] == {"dice": [">=", 0.75], "volume_error_pct": ["<=", 20.0]}
     report = (tmp_path / "report.html").read_text()
     assert "Scores against the CT" in report and report.count("<svg") >= 4
     assert "rib cage (3D): mean_surface_distance_mm" in capsys.readouterr().out

@@ -93,8 +93,11 @@ def score_lateral_borders(result, truth_points: dict) -> dict:
                    "higher_is_better": False, "unit": " mm"})
 
 
-def score_rib_cage(result, ribs_3d: np.ndarray, voxel_mm: float) -> dict:
-    """Surface distances (mm) of the 3D ribs to the CT's rib surfaces and coverage within 5 mm."""
+def score_rib_cage(result, ribs_3d: np.ndarray, voxel_mm: float, end_to_end: bool = False) -> dict:
+    """Surface distances (mm) of the 3D ribs to the CT's rib surfaces and coverage within 5 mm.
+
+    The targets (issue 5) hold for the true rib masks and points; end to end none is set.
+    """
     from .ribs import parse_rib_name
 
     per_rib, pred_all, truth_all = {}, [], []
@@ -116,14 +119,17 @@ def score_rib_cage(result, ribs_3d: np.ndarray, voxel_mm: float) -> dict:
               "surface_distance_95_mm": overall["hausdorff95_mm"],
               "coverage_within_5mm": fraction_within(truth_points, pred_points, 5.0),
               "ribs_scored": len(per_rib)}
-    return _entry(scores, {"mean_surface_distance_mm": ("<=", 4.0), "surface_distance_95_mm": ("<=", 10.0),
-                           "coverage_within_5mm": (">=", 0.70)},
-                  {"title": "Rib mean surface distance (mm)", "values": per_rib, "target": 4.0,
-                   "higher_is_better": False, "unit": " mm"})
+    targets = {} if end_to_end else {"mean_surface_distance_mm": ("<=", 4.0), "surface_distance_95_mm": ("<=", 10.0),
+                                     "coverage_within_5mm": (">=", 0.70)}
+    return _entry(scores, targets, {"title": "Rib mean surface distance (mm)", "values": per_rib,
+                                    "target": None if end_to_end else 4.0, "higher_is_better": False, "unit": " mm"})
 
 
 def score_lungs(result, lungs_3d: np.ndarray, voxel_mm: float, targets=(0.80, 5.0, 15.0)) -> dict:
-    """3D Dice, Jaccard, surface distances (mm) and volume error (%) of both lungs against the CT's."""
+    """3D Dice, Jaccard, surface distances (mm) and volume error (%) of both lungs against the CT's.
+
+    ``targets``: (Dice, mean distance in mm, volume error in %); None where none is set.
+    """
     merged = result.lungs.merged()
     both = volume_scores(merged, lungs_3d, voxel_mm)
     scores = {"dice": both["dice"], "jaccard": both["jaccard"],
@@ -137,13 +143,17 @@ def score_lungs(result, lungs_3d: np.ndarray, voxel_mm: float, targets=(0.80, 5.
             per_lung[side] = volume_scores(mesh, lungs_3d, voxel_mm, label=label)["dice"]
             scores[f"dice_{side}"] = per_lung[side]
     dice_target, distance_target, volume_target = targets
-    return _entry(scores, {"dice": (">=", dice_target), "mean_surface_distance_mm": ("<=", distance_target),
-                           "volume_error_pct": ("<=", volume_target)},
+    limits = {"dice": (">=", dice_target), "mean_surface_distance_mm": ("<=", distance_target),
+              "volume_error_pct": ("<=", volume_target)}
+    return _entry(scores, {name: limit for name, limit in limits.items() if limit[1] is not None},
                   {"title": "Lung Dice", "values": per_lung, "target": dice_target})
 
 
-def score_clipping(result, lungs_3d: np.ndarray, voxel_mm: float) -> dict:
-    """Share of the clipped volume's non-zero voxels inside the CT lungs, and of the CT lungs covered."""
+def score_clipping(result, lungs_3d: np.ndarray, voxel_mm: float, end_to_end: bool = False) -> dict:
+    """Share of the clipped volume's non-zero voxels inside the CT lungs, and of the CT lungs covered.
+
+    The targets (issue 7) hold for the lungs from the true 2D inputs; end to end none is set.
+    """
     clipped = result.volume_clipped
     truth = lungs_3d > 0
     shape = tuple(min(a, b) for a, b in zip(clipped.shape, truth.shape))
@@ -151,8 +161,9 @@ def score_clipping(result, lungs_3d: np.ndarray, voxel_mm: float) -> dict:
     truth = truth[: shape[0], : shape[1], : shape[2]]
     scores = {"inside_ct_lungs": float((inside & truth).sum() / max(inside.sum(), 1)),
               "ct_lungs_covered": float((inside & truth).sum() / max(truth.sum(), 1))}
-    return _entry(scores, {"inside_ct_lungs": (">=", 0.85), "ct_lungs_covered": (">=", 0.80)},
-                  {"title": "Clipped volume vs the CT lungs", "values": scores, "target": 0.80})
+    targets = {} if end_to_end else {"inside_ct_lungs": (">=", 0.85), "ct_lungs_covered": (">=", 0.80)}
+    return _entry(scores, targets, {"title": "Clipped volume vs the CT lungs", "values": scores,
+                                    "target": None if end_to_end else 0.80})
 
 
 def score_reconstruction(result, simulation, end_to_end: bool = True) -> dict:
@@ -168,10 +179,10 @@ def score_reconstruction(result, simulation, end_to_end: bool = True) -> dict:
     if result.sources.get("lateral points") != "given":  # given points are the truth's own: nothing to score
         metrics["lateral borders"] = score_lateral_borders(result, simulation.lateral_points)
     if result.rib_cage is not None:
-        metrics["rib cage (3D)"] = score_rib_cage(result, simulation.ribs_3d, voxel_mm)
-    if result.lungs is not None:
-        targets = (0.75, 5.0, 20.0) if end_to_end else (0.80, 5.0, 15.0)
+        metrics["rib cage (3D)"] = score_rib_cage(result, simulation.ribs_3d, voxel_mm, end_to_end)
+    if result.lungs is not None:  # issue 6: end to end, Dice and volume only
+        targets = (0.75, None, 20.0) if end_to_end else (0.80, 5.0, 15.0)
         metrics["lungs (3D)"] = score_lungs(result, simulation.lungs_3d, voxel_mm, targets)
     if result.volume_clipped is not None:
-        metrics["clipped volume"] = score_clipping(result, simulation.lungs_3d, voxel_mm)
+        metrics["clipped volume"] = score_clipping(result, simulation.lungs_3d, voxel_mm, end_to_end)
     return metrics
