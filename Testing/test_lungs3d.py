@@ -462,3 +462,49 @@ def test_rotation_without_an_angle_is_named():
     with pytest.raises(GeometryError, match="angle_deg"):
         lungs3d.reconstruct_lungs(two_lung_mask(), cage_points(), FRAME, rotation=object(),
                                   options=lungs3d.LungOptions(rotation="from_cage"))
+
+
+# --- a rib cage that does not reach over the lung fields ----------------------------------
+
+def slanted_slab(shape=(40, 10, 20), descent=12):
+    """A work-grid cage of two 'ribs' descending ``descent`` rows from the back (k = 19) to the front (k = 0):
+    rows 14..26 hold it, the back at the top, the front at the bottom."""
+    cage = np.zeros(shape, bool)
+    for top in (14, 16):
+        for k in range(shape[2]):
+            row = top + int(round(descent * (shape[2] - 1 - k) / (shape[2] - 1)))
+            cage[row - 1:row + 2, :, k] = True
+    return cage
+
+
+def test_cage_over_fields_completes_a_slab_and_keeps_a_cage_reaching_over_the_fields():
+    cage = slanted_slab()
+    rows = np.zeros(cage.shape[0], bool)
+    rows[5:35] = True  # the lung fields reach above and below the slab
+    done = lungs3d.cage_over_fields(cage, rows, descent_rows=12)
+    assert not cage[14, :, :5].any() and done[14, :, :5].all()  # the front at the slab's top
+    assert not cage[28, :, -5:].any() and done[28, :, -5:].all()  # the back at its bottom
+    assert done[5].any() and done[34].any()  # over every row of the fields
+    within = np.zeros(cage.shape[0], bool)
+    within[15:25] = True
+    assert lungs3d.cage_over_fields(cage, within, descent_rows=12) is cage
+
+
+def test_rib_descent_is_the_drop_from_the_back_to_the_front():
+    a = np.linspace(-200.0, -20.0, 50)  # back to front
+    points = np.stack([np.full_like(a, -100.0), a, -50.0 - 0.5 * (a + 200.0)], axis=1)  # 90 mm drop
+    assert lungs3d.rib_descent_mm(points) == pytest.approx(73.0, abs=2.0)  # from fifth to fifth: 0.8 of it
+    assert lungs3d.rib_descent_mm(points * [1, 1, -1]) == 0.0  # front higher than back: no descent
+
+
+def test_lungs_reach_over_a_cage_of_the_middle_ribs_only():
+    full = cage_points()
+    middle = box_points((-230.0, -180.0, -170.0), (-10.0, -20.0, -30.0), 17)
+    middle = middle[(middle[:, 2] > -110.0) & (middle[:, 2] < -90.0)]  # ribs found only at S -109..-91
+    mask = two_lung_mask()  # rows 35..65: S -131..-71
+    options = lungs3d.LungOptions(**NO_PRIORS)
+    whole = lungs3d.reconstruct_lungs(mask, full, FRAME, options=options)
+    part = lungs3d.reconstruct_lungs(mask, middle, FRAME, options=options)
+    for side in lungs3d.SIDES:
+        assert part.volumes_ml[side] == pytest.approx(whole.volumes_ml[side], rel=0.1)
+    assert any("rib cage ends" in w for w in part.warnings) and not any("rib cage ends" in w for w in whole.warnings)

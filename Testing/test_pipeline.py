@@ -246,6 +246,8 @@ def test_validate_scores_every_stage_against_the_ct(reference_ct, tmp_path, caps
     assert metrics["rib cage (3D)"]["scores"]["ribs_scored"] >= 10
     # end to end, only the targets the stage issues set end to end are shown
     assert metrics["rib cage (3D)"]["targets"] == {}
+    assert set(metrics["rib measurements"]["targets"]) == {"rbar_error_pct", "Sr_mean_error_pct", "R_mean_error_pct"}
+    assert "rbar_all_pairs_error_pct" in metrics["rib measurements"]["scores"]
     assert metrics["lungs (3D)"]["targets"] == {"dice": [">=", 0.75], "volume_error_pct": ["<=", 20.0]}
     report = (tmp_path / "report.html").read_text()
     assert "Scores against the CT" in report and report.count("<svg") >= 4

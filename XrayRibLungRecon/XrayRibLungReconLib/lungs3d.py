@@ -100,6 +100,7 @@ LUNG_LABELS = {"left": 1, "right": 2}  # as in the truth lungs.nrrd
 ENGINES = ("manifold", "vtk")
 METHODS = ("support", "plain")
 ROTATIONS = ("from_cage", "none")
+GAP_WARNING_MM = 15.0  # lung fields this far beyond the rib cage (about half a rib spacing) are warned about
 LEVEL_WITH_LATERAL = 0.42  # the support's iso-level when the lateral field bounds it (LungOptions.surface_level)
 
 
@@ -659,6 +660,52 @@ def hull_mask(hull: vtkPolyData, grid: WorkGrid) -> np.ndarray:
     return voxelize_mesh(hull, grid.shape, grid.voxel_mm)
 
 
+def rib_descent_mm(points: np.ndarray) -> float:
+    """How far (mm) the ribs descend from their posterior to their anterior ends: the median height (S) of the
+    back fifth of the interior points (by A) minus that of the front fifth; 0 if the front lies higher."""
+    a = points[:, 1]
+    back, front = np.quantile(a, [0.2, 0.8])
+    return max(0.0, float(np.median(points[a <= back, 2]) - np.median(points[a >= front, 2])))
+
+
+def cage_over_fields(cage: np.ndarray, field_rows: np.ndarray, descent_rows: int) -> np.ndarray:
+    """The rib-cage mask (work grid) completed over the rows ``field_rows`` (bool per grid row) it does not reach.
+
+    Where ribs were not found above or below (automatic seeds find the middle ribs first), the cage of the
+    ribs found is a slanted slab: each rib descends ``descent_rows`` from its back to its front, so at the
+    slab's top only the back of the chest is inside it and at its bottom only the front. There each cross-
+    section is made the union of the cross-sections within ``descent_rows`` above and below (the chest's
+    section changes little over one rib's descent); beyond, the outermost cross-section of at least half the
+    largest area is copied outward (the end caps taper), and the PA and lateral fields bound the rest. A cage
+    reaching over the rows is kept as it is.
+    """
+    rows = np.nonzero(cage.any(axis=(1, 2)))[0]
+    needed = np.nonzero(field_rows)[0]
+    if not rows.size or not needed.size or (needed.min() >= rows.min() and needed.max() <= rows.max()):
+        return cage
+    if descent_rows > 0:
+        cage = ndimage.maximum_filter1d(cage.view(np.uint8), size=2 * descent_rows + 1, axis=0).astype(bool)
+    area = cage.sum(axis=(1, 2))
+    full = np.nonzero(area >= 0.5 * area.max())[0]
+    out = cage.copy()
+    if needed.min() < full.min():
+        out[:full.min()] |= cage[full.min()]
+    if needed.max() > full.max():
+        out[full.max() + 1:] |= cage[full.max()]
+    return out
+
+
+def cage_gaps_mm(points: np.ndarray, lung_mask_pa: np.ndarray, frame: ImageFrame) -> tuple[float, float]:
+    """How far (mm) the PA lung fields reach above and below the rib cage's interior points (RAS mm; 0 where
+    the cage covers them)."""
+    rows = np.nonzero(np.asarray(lung_mask_pa).any(axis=1))[0]
+    if not rows.size:
+        return 0.0, 0.0
+    top_s, bottom_s = -(rows.min() + 0.5) * frame.spacing_mm, -(rows.max() + 0.5) * frame.spacing_mm
+    s = points[:, 2]
+    return max(0.0, top_s - float(s.max())), max(0.0, float(s.min()) - bottom_s)
+
+
 def image_on_grid(image: np.ndarray, frame: ImageFrame, grid: WorkGrid, view: str, order: int = 1) -> np.ndarray:
     """A PA (rows x R) or lateral (rows x A) image sampled at the grid's (S, R) or (S, A) voxel centres."""
     s = grid.centres_ras(0)
@@ -888,6 +935,11 @@ def reconstruct_lungs(lung_mask_pa: np.ndarray, interior_points: np.ndarray, fra
         warnings.append("manifold3d is not installed: the Boolean uses VTK (slower, less robust)")
         engine = "vtk"
 
+    above_mm, below_mm = cage_gaps_mm(points, lung_mask_pa, frame)
+    if max(above_mm, below_mm) > GAP_WARNING_MM and options.method == "support":
+        warnings.append(f"the rib cage ends {above_mm:.0f} mm below the lung fields' top and {below_mm:.0f} mm above "
+                        "their bottom (ribs not found there): the lungs there are bounded by the lung fields and the "
+                        "cage's end cross-sections")
     report(0.05, "extruding the PA lung fields")
     t = time.perf_counter()
     a_range = _depth_range(points, borders, frame, options.depth_margin_mm)
@@ -915,7 +967,8 @@ def reconstruct_lungs(lung_mask_pa: np.ndarray, interior_points: np.ndarray, fra
     if options.method == "support":
         report(0.4, "lung support: rib cage, PA fields" + (", lateral field" if lateral_lung_mask is not None else ""))
         t = time.perf_counter()
-        raw = lung_support_meshes(fields, hull, frame, options, lateral_lung_mask, rotation_deg, prior_rotation_deg)
+        raw = lung_support_meshes(fields, hull, frame, options, lateral_lung_mask, rotation_deg, prior_rotation_deg,
+                                  rib_descent_mm(points))
         stages["support"] = raw
         timings["support"] = time.perf_counter() - t
 
@@ -1040,7 +1093,7 @@ def _within_lateral(volume: np.ndarray, lateral_grid: np.ndarray | None) -> np.n
 
 def lung_support_meshes(fields: dict[str, np.ndarray], hull: vtkPolyData, frame: ImageFrame, options: LungOptions,
                         lateral_lung_mask: np.ndarray | None = None, rotation_deg: float = 0.0,
-                        prior_rotation_deg: float = 0.0) -> dict[str, vtkPolyData]:
+                        prior_rotation_deg: float = 0.0, descent_mm: float = 0.0) -> dict[str, vtkPolyData]:
     """Per lung, the closed surface of the voxels inside the rib-cage hull, the extruded PA support field
     (``support_fields``) and, when given, the extruded lateral lung field. Anatomical priors (``LungOptions``):
     below the field only the back ``posterior_down_fraction`` of the depth, to ``bottom_margin_mm`` below
@@ -1051,7 +1104,8 @@ def lung_support_meshes(fields: dict[str, np.ndarray], hull: vtkPolyData, frame:
     the drawn field's rays bounded by the lateral field in front, behind and above only.
     With ``posterior_down_fraction`` 0 and a lateral field every column continues to the image bottom.
     ``rotation_deg``: the patient's rotation; each lung takes its part of the lateral field
-    (``lateral_fields_per_lung``)."""
+    (``lateral_fields_per_lung``). A cage that does not reach over the fields (ribs not found above or below)
+    is completed by ``cage_over_fields`` with the ribs' ``descent_mm`` (``rib_descent_mm``)."""
     grid = work_grid(frame, options.voxel_mm)
     lateral = lateral_down = None
     if lateral_lung_mask is not None:
@@ -1059,9 +1113,13 @@ def lung_support_meshes(fields: dict[str, np.ndarray], hull: vtkPolyData, frame:
         if options.pa_rays_below_dome or options.recess_below_dome:  # cut per lung after continuing down
             lateral_down = lateral_fields_per_lung(continue_down(_largest_filled(lateral_lung_mask)), fields, frame,
                                                    rotation_deg)
-    cage = hull_mask(hull, grid)
     margin_mm = options.bottom_margin_mm if lateral_lung_mask is None else options.bottom_margin_lateral_mm
     margin_px = None if margin_mm is None else margin_mm / frame.spacing_mm
+    field_rows = np.any([mask_on_grid(fields[side], frame, grid, "pa").any(axis=1) for side in SIDES], axis=0)
+    below = np.nonzero(field_rows)[0]
+    if below.size:  # the posterior recess reaches below the fields
+        field_rows[below.max():below.max() + 1 + int(round((margin_mm or 0.0) / grid.voxel_mm))] = True
+    cage = cage_over_fields(hull_mask(hull, grid), field_rows, int(round(descent_mm / grid.voxel_mm)))
     posterior_down = options.extend_down and options.posterior_down_fraction > 0
     extend = options.extend_down and lateral_lung_mask is not None and not posterior_down
     regions = support_fields(fields, options.convex_fields, extend, margin_px if extend else None)

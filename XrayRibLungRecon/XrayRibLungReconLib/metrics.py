@@ -48,6 +48,9 @@ def score_rib_masks(result, truth_masks: dict, lung_field: np.ndarray) -> dict:
 
 
 def score_measurements(result, truth_masks: dict) -> dict:
+    """Errors (%) of rbar, Sr and R against the same measurements on the true masks: Sr and R of the ribs both
+    measure, rbar over the consecutive pairs both measure (and, untargeted, against all true pairs: with
+    automatic seeds the ribs found are the middle ones, whose spacing differs from the mean)."""
     from .ribs import measure_ribs
 
     truth = measure_ribs(truth_masks, result.frame.spacing_mm)
@@ -59,8 +62,12 @@ def score_measurements(result, truth_masks: dict) -> dict:
                 if getattr(truth.ribs[n], attribute) > 0]
 
     sr, r = relative_errors("bone_radius_px"), relative_errors("rib_radius_px")
+    pairs = sorted(set(truth.spacings_px) & set(ours.spacings_px))  # rbar over the same rib pairs
+    same_pairs = (np.mean([ours.spacings_px[p] for p in pairs]) / np.mean([truth.spacings_px[p] for p in pairs])
+                  if pairs else float("nan"))
     scores = {
-        "rbar_error_pct": 100 * abs(ours.rbar_px / truth.rbar_px - 1.0),
+        "rbar_error_pct": 100 * abs(same_pairs - 1.0),
+        "rbar_all_pairs_error_pct": 100 * abs(ours.rbar_px / truth.rbar_px - 1.0),  # against all true pairs
         "Sr_mean_error_pct": 100 * float(np.mean(sr)) if sr else float("nan"),
         "R_mean_error_pct": 100 * float(np.mean(r)) if r else float("nan"),
     }
