@@ -38,6 +38,8 @@ all cases and support inputs), and the slider update time (decimation + Loop sub
 
 ``--held-out`` runs only the default (``support/field+lat``, true inputs) on settings no default was chosen on
 (``HELD_OUT``, up to +-10 deg) and prints their scores against the issue's targets.
+``--automatic`` runs the whole pipeline with nothing clicked (automatic rib seeds and lateral points, as a user
+who gives only the two images) on ``CASES`` and ``HELD_OUT`` and prints the lungs against the end-to-end targets.
 """
 
 import argparse
@@ -227,16 +229,36 @@ def held_out(ct) -> None:
           f"volume error {worst['vol_err']:.1f} % (target <= 15)")
 
 
+def automatic(ct) -> None:
+    """The lungs of ``pipeline.reconstruct`` from the two images alone (no seeds, no points) against the
+    end-to-end targets; the ribs it found and the warnings on the cage."""
+    from XrayRibLungReconLib.pipeline import ReconstructionInputs, ReconstructionOptions, reconstruct
+
+    print(f"{'case':>16} {'dice':>6} {'msd':>6} {'hd95':>6} {'vol%':>7} {'ribs':>5}  warnings on the cage", flush=True)
+    worst = {"dice": 1.0, "vol_err": 0.0}
+    for spacing, rotation, noise in CASES + HELD_OUT:
+        sim = simulate(ct, SimulationSettings(spacing_mm=spacing, rotation_deg=rotation, noise=noise))
+        result = reconstruct(sim.pa, sim.lateral, ReconstructionInputs(), ReconstructionOptions(volume=False))
+        s = lung_scores(result.lungs.meshes, sim)
+        cage_warnings = [w.split(" (")[0] for w in result.warnings if "rib cage ends" in w]
+        print(f"{spacing:g}mm {rotation:+g}deg n{noise:g}".rjust(16)
+              + f" {s['dice']:6.3f} {s['msd']:6.2f} {s['hd95']:6.1f} {s['vol_err']:+7.1f} "
+              f"{len(result.rib_cage.meshes):5d}  {'; '.join(cage_warnings)}", flush=True)
+        worst = {"dice": min(worst["dice"], s["dice"]), "vol_err": max(worst["vol_err"], abs(s["vol_err"]))}
+    print(f"worst: dice {worst['dice']:.3f} (target >= 0.75), volume error {worst['vol_err']:.1f} % (target <= 20)")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     mode = parser.add_mutually_exclusive_group()
     mode.add_argument("--quick", action="store_true", help="one case")
     mode.add_argument("--held-out", action="store_true", help="the default on the held-out settings only")
+    mode.add_argument("--automatic", action="store_true", help="the whole pipeline with nothing clicked")
     args = parser.parse_args()
     faulthandler.enable()  # VTK's Boolean filter can crash: say where
     ct = load_reference_ct()
-    if args.held_out:
-        held_out(ct)
+    if args.held_out or args.automatic:
+        (held_out if args.held_out else automatic)(ct)
         return
     options = lungs3d.LungOptions()
     print(f"defaults: method {options.method}, engine {options.engine}, reduction {options.reduction}, "
