@@ -62,7 +62,7 @@ def test_every_stage_is_kept_and_refinement_does_not_hurt():
     assert dice["mediastinum"] >= dice["refined"] - 0.002  # uniform dark lung next to the spine is kept
     assert dice["closed"] >= dice["refined"] - 0.002  # these ellipses have no notch to close
     assert np.array_equal(result.stages["closed"], result.mask)
-    unclosed = lf.segment_lung_fields(radiograph, lf.LungFieldParameters(notch_closing_mm=0))
+    unclosed = lf.segment_lung_fields(radiograph, lf.LungFieldParameters(notch_closing_mm=0, apex_convex_mm=0))
     assert "closed" not in unclosed.stages and np.array_equal(unclosed.stages["mediastinum"], unclosed.mask)
     no_prior = lf.segment_lung_fields(radiograph, lf.LungFieldParameters(right_mediastinum_mm=0, left_mediastinum_mm=0))
     assert "mediastinum" not in no_prior.stages and "closed" in no_prior.stages
@@ -82,17 +82,54 @@ def test_close_notches_fills_narrow_notches_only():
     assert closed[10, 10] == lf.RIGHT  # convex corners are kept
 
 
+def test_traced_contours_rasterize_back_to_the_same_region():
+    """Contour -> polygon is exact, with no half-pixel shift (it moved every border down and to the image's right)."""
+    from skimage import measure
+
+    region = np.zeros((60, 60), bool)
+    region[10:50, 12:40] = True
+    region[20:30, 30:40] = False  # a notch from the right
+    contour = max(measure.find_contours(np.pad(region.astype(np.float32), 1), 0.5), key=len)[:-1] - 1.0
+    assert np.array_equal(lf.polygon_mask(contour, region.shape), region)
+    square = lf.polygon_mask(np.array([[9.6, 11.6], [9.6, 20.4], [20.4, 20.4], [20.4, 11.6]]), (30, 30))
+    assert np.array_equal(np.flatnonzero(square.any(axis=1))[[0, -1]], [10, 20])
+    assert np.array_equal(np.flatnonzero(square.any(axis=0))[[0, -1]], [12, 20])
+
+
+def test_convex_apices_fill_the_dent_of_a_rib_in_the_apex_only():
+    from XrayRibLungReconLib.lung_field_priors import convex_apices
+
+    rows, cols = np.mgrid[0:200, 0:200]
+    right = ((rows - 100) / 80.0) ** 2 + ((cols - 50) / 40.0) ** 2 <= 1  # apex at row 20
+    left = ((rows - 100) / 80.0) ** 2 + ((cols - 150) / 40.0) ** 2 <= 1
+    labels = np.zeros((200, 200), np.uint8)
+    labels[right], labels[left] = lf.RIGHT, lf.LEFT
+    from scipy import ndimage
+
+    # a rib's bright edge cut 5 px into the apex's lateral slope, and a bay low in the other lung
+    dent = right & ~ndimage.binary_erosion(right, iterations=5) & (cols > 55) & (cols < 75) & (rows < 33)
+    low = left & (rows > 120) & (cols > 175)
+    labels[dent | low] = 0
+    out = convex_apices(labels, 15.0)
+    inner = ndimage.binary_erosion(right, iterations=2)  # the hull's chords cut the arc by about 1 px
+    assert dent.sum() > 40 and (out[dent & inner] == lf.RIGHT).all()  # the dent near the apex is filled
+    assert (out[low] == 0).all()  # below the apex nothing changes
+    assert (out[labels > 0] == labels[labels > 0]).all() and not (out[:, 95:105] > 0).any()
+    assert np.array_equal(convex_apices(labels, 0.0), labels)
+
+
 @pytest.mark.parametrize("name, value", [("notch_closing_mm", -1.0), ("right_mediastinum_mm", -5.0),
                                          ("left_mediastinum_mm", float("nan")), ("mediastinum_extent", 1.5),
-                                         ("mediastinum_evidence", -0.1)])
+                                         ("mediastinum_evidence", -0.1), ("apex_convex_mm", -2.0)])
 def test_bad_lengths_and_shares_are_refused(name, value):
     with pytest.raises(XrayReconError, match=name):
         lf.LungFieldParameters(**{name: value})
 
 
-def mediastinum_phantom(tilt=0.0):
+def mediastinum_phantom(tilt=0.0, cava_from_mm=12):
     """1 mm grid, 300 x 300 mm: two dark lungs, a bright spine whose centre runs at col 150 + tilt * row, and
-    beside it on the patient's right (image left) a faint vertical band 20-38 mm from it (a vena cava)."""
+    beside it on the patient's right (image left) a faint vertical band ``cava_from_mm``-38 mm from it (a vena
+    cava; from 12 mm it borders the lung field's medial edge, as the vena cava borders the mediastinum)."""
     rows, cols = np.mgrid[0:300, 0:300].astype(float)
     centre = 150 + tilt * rows
     image = np.full((300, 300), 0.6, np.float32)
@@ -102,7 +139,7 @@ def mediastinum_phantom(tilt=0.0):
     labels[lungs & (cols > centre + 12) & (cols < 270)] = lf.LEFT
     image[labels > 0] = 0.25
     image[np.abs(cols - centre) <= 12] = 0.85
-    cava = (labels == lf.RIGHT) & (cols > centre - 38) & (cols < centre - 20) & (rows < 120)
+    cava = (labels == lf.RIGHT) & (cols > centre - 38) & (cols < centre - cava_from_mm) & (rows < 120)
     image[cava] = 0.32
     return image, labels, cava, centre
 
@@ -133,6 +170,33 @@ def test_superior_mediastinum_prior_takes_off_the_vena_cava_only():
     assert (kept[200:] == labels[200:]).all()  # below the superior mediastinum nothing changes
     off = superior_mediastinum_prior(image, labels, 1.0, 0.0, 0.0, 0.4, 0.05)
     assert np.array_equal(off, labels)
+
+
+def test_superior_mediastinum_prior_keeps_a_bright_band_apart_from_the_mediastinum():
+    """A faint band with dark lung between it and the mediastinum is a vessel, not the vena cava's shoulder."""
+    from XrayRibLungReconLib.lung_field_priors import superior_mediastinum_prior
+
+    image, labels, band, _ = mediastinum_phantom(0.02, cava_from_mm=20)
+    kept = superior_mediastinum_prior(image, labels, 1.0, 45.0, 15.0, 0.4, 0.05)
+    assert band.any() and (kept[band] == lf.RIGHT).all()
+
+
+def test_superior_mediastinum_prior_compares_each_row_with_its_own_lung():
+    """Bright apices raise the upper lung fields' median above the shoulder lower down: each row's own lung
+    is the reference, so the shoulder is taken off on the darker rows too."""
+    from XrayRibLungReconLib.lung_field_priors import superior_mediastinum_prior
+
+    image, labels, cava, centre = mediastinum_phantom(0.0)
+    rows, cols = np.mgrid[0:300, 0:300]
+    apex_rows = (rows < 100) & (labels > 0)
+    image[apex_rows] = 0.35  # apices brighter than the lung below them
+    image[cava & (rows < 100)] = 0.39
+    image[cava & (rows >= 100)] = 0.29  # 0.04 above its own row's lung (0.25), below the apices
+    kept = superior_mediastinum_prior(image, labels, 1.0, 45.0, 15.0, 0.4, 0.05)
+    lower_shoulder = cava & (rows >= 104) & (rows < 112) & (cols > centre - 36)  # 1-2 mm off its blurred ends
+    assert lower_shoulder.any() and not (kept[lower_shoulder] > 0).any()
+    assert (kept[apex_rows & ~cava & (np.abs(cols - centre) > 45)] == labels[apex_rows & ~cava
+                                                                         & (np.abs(cols - centre) > 45)]).all()
 
 
 def test_contours_are_discretized_every_half_rbar_from_the_top():

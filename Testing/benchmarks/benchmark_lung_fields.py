@@ -7,7 +7,9 @@ Simulates PA radiographs of the reference CT over a sweep of detector spacings
 lung fields and scores every stage against ``lung_mask_pa`` (the lung field a
 radiologist draws): pixel accuracy and Dice, with the source paper's accuracies
 beside ours, the time per image, the final scores per contrast curve, spacing and
-rotation, and whether refinement ever lowered a score. Last, the **real-style exports**:
+rotation, the final error by boundary part (apex, lateral wall, medial upper, heart border,
+diaphragm: FP / FN shares and signed distance in mm), and whether refinement ever lowered a
+score. Last, the **real-style exports**:
 the 0.7 mm simulations (each rotation, display gamma 1.3) saved as 8-bit JPEGs without
 spacing, 256/512/1024 px high, plain (quality 90), with a 4 % dark border (quality 75) or
 a burned-in white text label (quality 60), loaded as a user's file would be and scored
@@ -59,8 +61,74 @@ def displayed(linear: Radiograph, noise: float, gamma: float, seed: int = 0) -> 
     return Radiograph(pixels, linear.spacing_mm, linear.view, linear.source, list(linear.warnings))
 
 
+def truth_sides(sim) -> dict[str, np.ndarray]:
+    """The truth lung fields of a simulation: 'both' (``lung_mask_pa``), 'left' and 'right'."""
+    return {"both": sim.truth_masks["lung_mask_pa"], "left": sim.truth_masks["lung_mask_pa_left"],
+            "right": sim.truth_masks["lung_mask_pa_right"]}
+
+
+BOUNDARY_PARTS = ("apex", "lateral wall", "medial upper", "heart border", "diaphragm")
+
+
+def boundary_parts(side_truth: np.ndarray, side: str, spacing_mm: float) -> np.ndarray:
+    """Each boundary pixel of one truth lung field labelled with its part (index into ``BOUNDARY_PARTS``,
+    -1 elsewhere), from its outward normal (the truth smoothed 3 mm): medial (toward the image centre)
+    above / below the field's mid-height, lateral, up or down."""
+    from scipy import ndimage
+
+    boundary = side_truth & ~ndimage.binary_erosion(side_truth)
+    grad_r, grad_c = np.gradient(ndimage.gaussian_filter(side_truth.astype(float), 3.0 / spacing_mm))
+    length = np.hypot(grad_r, grad_c) + 1e-9
+    rows, cols = np.nonzero(boundary)
+    toward_centre = -grad_c[rows, cols] / length[rows, cols] * (-1.0 if side == "left" else 1.0)
+    downward = -grad_r[rows, cols] / length[rows, cols]
+    span = np.flatnonzero(side_truth.any(axis=1))
+    upper = rows < 0.5 * (span[0] + span[-1])
+    part = np.where(toward_centre > 0.6, np.where(upper, 2, 3), np.where(toward_centre < -0.6, 1,
+                    np.where(downward < 0, 0, 4)))
+    labels = np.full(side_truth.shape, -1)
+    labels[rows, cols] = part
+    return labels
+
+
+def part_errors(labels: np.ndarray, sides: dict, spacing_mm: float) -> dict:
+    """Per (side, part): the share of the image wrongly inside ours (FP) and wrongly outside (FN), each error
+    pixel given to the part of its nearest truth boundary pixel, and the signed distance (mm, + = ours
+    outside the truth) of our border at the part's truth boundary pixels, mean and mean absolute."""
+    from scipy import ndimage
+
+    from XrayRibLungReconLib.lung_fields import LEFT, RIGHT
+
+    out = {}
+    for side, value in (("left", LEFT), ("right", RIGHT)):
+        truth, ours = sides[side], labels == value
+        parts = boundary_parts(truth, side, spacing_mm)
+        _, nearest = ndimage.distance_transform_edt(parts < 0, return_indices=True)
+        part_of = parts[nearest[0], nearest[1]]
+        signed = np.where(ours, ndimage.distance_transform_edt(ours), -ndimage.distance_transform_edt(~ours))
+        for index, name in enumerate(BOUNDARY_PARTS):
+            at = parts == index
+            mine = part_of == index
+            out[(side, name)] = ((ours & ~truth & mine).mean(), (truth & ~ours & mine).mean(),
+                                 signed[at].mean() * spacing_mm if at.any() else np.nan,
+                                 np.abs(signed[at]).mean() * spacing_mm if at.any() else np.nan)
+    return out
+
+
+def print_part_errors(errors: list[dict]) -> None:
+    """The mean of ``part_errors`` over the sweep."""
+    print("\nfinal stage error by boundary part (mean over the sweep; the patient's left lung is on the "
+          "image's right)")
+    print("  side   part            FP %    FN %   signed mm  |d| mm")
+    for key in errors[0]:
+        values = np.array([e[key] for e in errors])
+        print(f"  {key[0]:<6} {key[1]:<13} {100 * values[:, 0].mean():6.2f}  {100 * values[:, 1].mean():6.2f}"
+              f"   {np.nanmean(values[:, 2]):8.2f}  {np.nanmean(values[:, 3]):6.2f}")
+
+
 def simulated_cases(ct, settings_list, exact: bool):
-    """Yield (setting, PA radiograph, truth mask, gamma-1 noise-free PA) for every setting of the sweep."""
+    """Yield (setting, PA radiograph, truth masks (``truth_sides``), gamma-1 noise-free PA) for every setting
+    of the sweep."""
     projected, seen = {}, set()
     for spacing, rotation, noise, gamma in settings_list:
         if exact:
@@ -70,14 +138,14 @@ def simulated_cases(ct, settings_list, exact: bool):
                                                   gamma=gamma))
             linear = simulate(ct, SimulationSettings(spacing_mm=spacing, rotation_deg=rotation, noise=0.0,
                                                      gamma=1.0)).pa if first else None
-            yield (spacing, rotation, noise, gamma), sim.pa, sim.truth_masks["lung_mask_pa"], linear
+            yield (spacing, rotation, noise, gamma), sim.pa, truth_sides(sim), linear
             continue
         if (spacing, rotation) not in projected:
             projected.clear()
             sim = simulate(ct, SimulationSettings(spacing_mm=spacing, rotation_deg=rotation, noise=0.0, gamma=1.0))
-            projected[(spacing, rotation)] = (sim.pa, sim.truth_masks["lung_mask_pa"])
-        linear, truth = projected[(spacing, rotation)]
-        yield (spacing, rotation, noise, gamma), displayed(linear, noise, gamma), truth, linear
+            projected[(spacing, rotation)] = (sim.pa, truth_sides(sim))
+        linear, sides = projected[(spacing, rotation)]
+        yield (spacing, rotation, noise, gamma), displayed(linear, noise, gamma), sides, linear
 
 
 EXPORT_HEIGHTS = (256, 512, 1024)
@@ -155,7 +223,9 @@ def main() -> None:
     results, seconds, lowered, exports = {}, [], [], {}
     by = {"gamma": {}, "spacing mm": {}, "rotation deg": {}, "noise": {}}
     print(f"{'spacing':>7} {'rot':>4} {'noise':>5} {'gamma':>5} {'px':>9} {'cpu s':>6}  accuracy / Dice per stage")
-    for (spacing, rotation, noise, gamma), pa, truth, linear in simulated_cases(ct, settings_list, args.exact):
+    errors = []
+    for (spacing, rotation, noise, gamma), pa, sides, linear in simulated_cases(ct, settings_list, args.exact):
+        truth = sides["both"]
         setting = f"{spacing:7.2f} {rotation:4.0f} {noise:5.2f} {gamma:5.1f}"
         if linear is not None and spacing == EXPORT_SPACING and rotation not in exports:
             exports[rotation] = (linear, truth)
@@ -177,6 +247,7 @@ def main() -> None:
             results.setdefault(stage, []).append(pairs[stage])
             row.append(f"{stage} {pairs[stage][0]:.4f}/{pairs[stage][1]:.4f}")
         final = pairs[list(pairs)[-1]]
+        errors.append(part_errors(result.labels, sides, spacing))
         for name, value in zip(by, (gamma, spacing, rotation, noise)):
             by[name].setdefault(value, []).append(final)
         if final[0] < pairs["discretized"][0] or final[1] < pairs["discretized"][1]:
@@ -190,6 +261,8 @@ def main() -> None:
               f"{dice.mean():.4f} ({dice.min():.4f})")
     for title, groups in by.items():
         summary(title, groups)
+    if errors:
+        print_part_errors(errors)
     print(f"\nrefinement (final vs discretized) lowered accuracy or Dice in {len(lowered)} of {len(seconds)} cases"
           + (": " + "; ".join(lowered) if lowered else ""))
     large = np.array([(wall, cpu) for shape, wall, cpu in seconds if max(shape) >= 1000])

@@ -1,11 +1,16 @@
 """Anatomical priors for the PA lung fields (beyond method.md section 3).
 
+The convex apex prior: the top of each lung field is a dome, convex in the PA view. The first rib and
+the clavicle cross it, and their bright edges leave dents that the profile placement takes for the
+border; the top ``apex_convex_mm`` of each lung field is replaced by its convex hull (``convex_apices``).
+
 The superior mediastinum prior: above the hila the mediastinum (trachea, superior vena cava,
 brachiocephalic veins, aortic arch) lies over the spine, so the medial border of each upper lung
 field stays a minimum distance (mm) from the spine's centre line. Where the profile placement left
-the lung field closer than that, the pixels that are brighter than the lung are taken off: the
-superior vena cava is a soft-tissue shoulder over which the image is only slightly brighter than
-lung, so the profiles' first rise often lies past it, next to the spine.
+the lung field closer than that, the pixels that are brighter than the lung of their own row are taken
+off, as one run from the medial border: the superior vena cava is a soft-tissue shoulder over which
+the image is only slightly brighter than lung, so the profiles' first rise often lies past it, next
+to the spine.
 
 Lengths are in mm; image rows run toward the feet, columns toward the patient's left (the patient's
 right lung is on the image's left). Labels follow ``lung_fields``: LEFT (1), RIGHT (2).
@@ -25,6 +30,31 @@ SPINE_ROWS_SHARE = 0.6  # the centre line is fitted on the top 60 % of the share
 EVIDENCE_VERTICAL_SMOOTHING_MM = 10.0  # smooths ribs (across) but keeps the vena cava's edge (along)
 MIN_SPINE_ROWS = 5
 EVIDENCE_HORIZONTAL_SMOOTHING_MM = 1.0  # little, so the spine's edge does not bleed into the lung
+ROW_LUNG_PERCENTILE = 10.0  # a row's dark lung: this percentile of its smoothed lung pixels (robust to noise)
+
+
+def convex_apices(labels: np.ndarray, depth_px: float) -> np.ndarray:
+    """Lung fields whose top ``depth_px`` rows (from each field's top-most row) are made convex.
+
+    Only background pixels are added (a lung never takes the other lung's pixels); ``depth_px`` <= 0
+    returns the labels unchanged.
+    """
+    from skimage.morphology import convex_hull_image
+
+    out = labels.copy()
+    if depth_px <= 0:
+        return out
+    for value in (LEFT, RIGHT):
+        rows = np.flatnonzero((labels == value).any(axis=1))
+        if not rows.size:
+            continue
+        top, stop = rows[0], rows[0] + int(round(depth_px))
+        cap = labels[top:stop] == value
+        if cap.sum() < 3:
+            continue
+        hull = convex_hull_image(cap)
+        out[top:stop][hull & (labels[top:stop] == 0)] = value
+    return out
 
 
 def shared_rows(labels: np.ndarray) -> tuple[int, int] | None:
@@ -85,16 +115,30 @@ def within_lungs_smoothed(image: np.ndarray, lungs: np.ndarray, sigma_px) -> np.
     return np.where(weight > 1e-3, total / np.maximum(weight, 1e-3), image)
 
 
+def medial_shoulder(brightness: np.ndarray, near: np.ndarray, level: float, medial_end_last: bool) -> np.ndarray:
+    """The run of ``near`` pixels brighter than ``level`` that starts at the medial end of one lung's row.
+
+    ``brightness`` and ``near`` are one row of one lung field (its pixels in column order); the medial
+    end is the last pixel for the patient's right lung (image left), the first for the left lung. Only
+    a run touching the mediastinum is taken, so a bright spot inside the lung (a vessel) never is.
+    """
+    bright = near & (brightness > level)
+    order = slice(None, None, -1) if medial_end_last else slice(None)
+    return np.cumprod(bright[order]).astype(bool)[order]
+
+
 def superior_mediastinum_prior(image: np.ndarray, labels: np.ndarray, spacing_mm: float, right_mm: float,
                                left_mm: float, extent: float, evidence: float) -> np.ndarray:
     """Lung fields with the superior mediastinum kept free (see the module docstring).
 
-    In the top ``extent`` of the height both lungs share, a pixel of the patient's right (left) lung
-    closer than ``right_mm`` (``left_mm``) to the spine's centre line is taken off when, smoothed
-    ``EVIDENCE_VERTICAL_SMOOTHING_MM`` along the rows, it is brighter than the upper lung fields'
-    median by ``evidence`` of the contrast between them and the spine's centre line. ``image`` should be
-    the normalised image before any presmoothing (the spine's blurred edge is no vena cava). A distance of 0
-    leaves that side alone; without a spine centre line the labels are returned unchanged.
+    In the top ``extent`` of the height both lungs share, on each row and each side, the pixels closer than
+    ``right_mm`` (``left_mm``) to the spine's centre line that, smoothed ``EVIDENCE_VERTICAL_SMOOTHING_MM``
+    along the rows, are brighter than that row's dark lung (the ``ROW_LUNG_PERCENTILE`` of the lung field's
+    row) by ``evidence`` of the contrast between it and the spine's centre line on the row, are taken off,
+    as one run from the medial border (the vena cava's shoulder). The reference is the row's own lung, not
+    the whole upper lung field: the apices are brighter than the lung beside the vena cava. ``image`` should
+    be the normalised image before any presmoothing (the spine's blurred edge is no vena cava). A distance of
+    0 leaves that side alone; without a spine centre line the labels are returned unchanged.
     """
     line = spine_centre_line(image, labels, spacing_mm)
     span = shared_rows(labels)
@@ -111,10 +155,15 @@ def superior_mediastinum_prior(image: np.ndarray, labels: np.ndarray, spacing_mm
         return labels.copy()
     sigma_px = (EVIDENCE_VERTICAL_SMOOTHING_MM / spacing_mm, EVIDENCE_HORIZONTAL_SMOOTHING_MM / spacing_mm)
     smooth = within_lungs_smoothed(image, labels > 0, sigma_px)
-    lung = float(np.median(smooth[upper[:, None] & (labels > 0)]))
-    upper_rows = np.flatnonzero(upper)
-    spine_cols = np.clip(np.round(centre[upper_rows]).astype(int), 0, labels.shape[1] - 1)
-    spine = float(np.median(ndimage.gaussian_filter(image.astype(np.float32), sigma_px)[upper_rows, spine_cols]))
+    spine = ndimage.gaussian_filter(image.astype(np.float32), sigma_px)
     out = labels.copy()
-    out[near & (smooth > lung + evidence * (spine - lung))] = 0
+    for row in np.flatnonzero(near.any(axis=1)):
+        spine_level = float(spine[row, int(np.clip(round(centre[row]), 0, labels.shape[1] - 1))])
+        for value in (LEFT, RIGHT):
+            cols = np.flatnonzero(labels[row] == value)
+            if not near[row, cols].any():
+                continue
+            lung = float(np.percentile(smooth[row, cols], ROW_LUNG_PERCENTILE))
+            level = lung + evidence * max(spine_level - lung, 0.0)
+            out[row, cols[medial_shoulder(smooth[row, cols], near[row, cols], level, value == RIGHT)]] = 0
     return out

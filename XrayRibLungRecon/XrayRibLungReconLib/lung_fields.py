@@ -7,9 +7,10 @@ tracing from the top-most pixel with a vertex every ``rbar / 2``; normal-profile
 refinement of the lower inner boundary. **Beyond** the paper, every boundary point
 (not only the lower inner ones) is placed by its own intensity profile with a rule for
 the part of the lung it faces (``place_boundary``), notches narrower than 30 mm are then
-closed (``close_notches``: hilar vessels and sharp cardiophrenic angles), and images
+closed (``close_notches``: hilar vessels and sharp cardiophrenic angles) and the apices made convex
+(``lung_field_priors.convex_apices``: the first rib and clavicle dent them), and images
 finer than 1 mm are segmented on a 1 mm grid. Before the closing, the upper lung fields are
-kept a minimum distance from the spine's centre line where the image is brighter than lung
+kept a minimum distance from the spine's centre line where the image is brighter than the lung of the same row
 (``lung_field_priors.superior_mediastinum_prior``: the superior vena cava's shoulder). A marker
 watershed on the gradient magnitude (``LungFieldParameters.edge_snap``) is kept as an option;
 on the simulated sweep it made the profile placement worse, so it is off by default.
@@ -63,16 +64,22 @@ class LungFieldParameters:
     max_area_fraction: float = 0.7  # a "lung field" larger than this share of the image is refused
     working_spacing_mm: float | None = 1.0  # finer images are segmented at this spacing, then mapped back
     notch_closing_mm: float = 15.0  # beyond: close notches narrower than twice this radius (0 = off)
-    # beyond: the superior mediastinum prior (lung_field_priors); minimum distance of each upper lung's
-    # medial border from the spine's centre line (0 = off): trachea half-width + vena cava on the right
-    right_mediastinum_mm: float = 30.0
+    # beyond: then the top of each lung field is made convex down to this depth (0 = off): the apex is a dome,
+    # the first rib and the clavicle leave dents in it (lung_field_priors.convex_apices; 10-20 mm measured alike)
+    apex_convex_mm: float = 15.0
+    # beyond: the superior mediastinum prior (lung_field_priors); how far from the spine's centre line each
+    # upper lung's medial border may be taken back where the image shows a shoulder (0 = off). On the right:
+    # trachea half-width + paratracheal stripe + vena cava (about 10 + 4 + 20 mm) and margin for rotation;
+    # the row's own image evidence decides within it (on the simulated sweep 40-55 mm gave the same fields)
+    right_mediastinum_mm: float = 45.0
     left_mediastinum_mm: float = 15.0  # about the vertebral body's half-width
     mediastinum_extent: float = 0.4  # the top share of the lung-field height it applies to (above the hila)
-    mediastinum_evidence: float = 0.05  # only pixels brighter than lung by this share of the spine-lung contrast
+    mediastinum_evidence: float = 0.05  # only pixels brighter than their row's lung by this share of the
+    # row's spine-lung contrast, as one run from the medial border
 
     def __post_init__(self):
         lengths = {"notch_closing_mm": self.notch_closing_mm, "right_mediastinum_mm": self.right_mediastinum_mm,
-                   "left_mediastinum_mm": self.left_mediastinum_mm}
+                   "left_mediastinum_mm": self.left_mediastinum_mm, "apex_convex_mm": self.apex_convex_mm}
         for name, value in lengths.items():
             if not np.isfinite(value) or value < 0:
                 raise InputImageError(f"{name} must be a length >= 0 mm, got {value}")
@@ -330,11 +337,12 @@ def trace_contour(region: np.ndarray, vertex_spacing_px: float) -> np.ndarray:
 
 
 def polygon_mask(vertices: np.ndarray, shape) -> np.ndarray:
-    """Rasterize a closed polygon of (row, col) vertices."""
+    """Rasterize a closed polygon of (row, col) vertices: the pixels whose centres (integer coordinates) lie
+    inside it, so a region's traced contour (on its pixel edges) gives the region back, unshifted."""
     from skimage.draw import polygon
 
     mask = np.zeros(shape, bool)
-    rr, cc = polygon(vertices[:, 0] + 0.5, vertices[:, 1] + 0.5, shape)
+    rr, cc = polygon(vertices[:, 0], vertices[:, 1], shape)
     mask[rr, cc] = True
     return mask
 
@@ -617,9 +625,13 @@ def segment_lung_fields(radiograph: Radiograph, params: LungFieldParameters | No
         contours = {side: trace_contour(final == value, vertex_px) for side, value in (("left", LEFT),
                                                                                        ("right", RIGHT))}
         stages["mediastinum"] = final > 0
-    if params.notch_closing_mm > 0:
+    if params.notch_closing_mm > 0 or params.apex_convex_mm > 0:
+        from .lung_field_priors import convex_apices
+
         report(0.95, "closing notches of the lung outlines")
-        final = close_notches(final, params.notch_closing_mm / spacing)
+        if params.notch_closing_mm > 0:
+            final = close_notches(final, params.notch_closing_mm / spacing)
+        final = convex_apices(final, params.apex_convex_mm / spacing)
         contours = {side: trace_contour(final == value, vertex_px) for side, value in (("left", LEFT),
                                                                                        ("right", RIGHT))}
         stages["closed"] = final > 0
