@@ -316,7 +316,7 @@ def centreline_path(name, rows, cols, half_px):
 def test_the_lateral_arc_gets_the_rib_thickness_measured_in_the_image(half_mm):
     """On a path along the rib's centre, the arc's half-height is measured from the image, so Sr (half
     the run inward from the mask's lateral-most pixel, ``measure_rib``) is within 10 % of the true
-    mask's; the bound alone (``edge_on_max_half_mm`` 5 mm on a coarse 5.5 mm half-height) is not."""
+    mask's; the bound alone (``edge_on_max_half_mm`` on a coarse 5.5 mm half-height) is not."""
     from XrayRibLungReconLib.rib_segmentation import (
         RibSegmentationOptions,
         _fill,
@@ -511,3 +511,61 @@ def test_a_floating_rib_ends_at_its_tip_without_a_hook(share):
     ours, true = measure_rib(mask, "rib_left_11", SPACING), measure_rib(truth, "rib_left_11", SPACING)
     assert abs(ours.bone_radius_px - true.bone_radius_px) <= 1.5, (ours.bone_radius_px, true.bone_radius_px)
     assert dice(mask, truth) > 0.7
+
+
+def rib_with_descending_anterior(number, side, angle_deg=30.0, length_px=25.0):
+    """A rib whose arc turns 30 deg below its medial end, then runs ``length_px`` (50 mm) medially
+    ``angle_deg`` downward (an anterior part in PA, crossing the posterior parts of the ribs below):
+    (arc rows, cols), (anterior rows, cols) px."""
+    sign = 1 if side == "left" else -1
+    phi = np.deg2rad(np.linspace(-90, 30, 300))
+    rows, cols = 30 + number * LEVEL + 26.0 * np.sin(phi), MIDLINE + sign * (15 + 48.0 * np.cos(phi))
+    along = np.linspace(0, length_px, 100)[1:]
+    angle = np.deg2rad(angle_deg)
+    return (rows, cols), (rows[-1] + along * np.sin(angle), cols[-1] - sign * along * np.cos(angle))
+
+
+def test_a_faint_anterior_part_is_followed_across_the_posterior_part_of_the_rib_below():
+    """An anterior part half as bright as the rest of the rib (in PA the anterior parts are the fainter),
+    descending 30 deg medially, crosses the posterior part of the rib below, where the other rib's mask is
+    no evidence: the branch pays ``anterior_bias`` per mm there and must still carry on beyond it (the
+    reference CT's anterior parts of ribs 2-5 cross one or two posterior parts). With a bias of 0.35 of the
+    posterior part's median response rib 2's anterior part was dropped (recall 0 here)."""
+    lung = lung_pair(half_height=60, half_width=32)
+    image = chest_image(lung)
+    anterior, seeds = {}, {}
+    for side in ("left", "right"):
+        for number in (2, 3, 4, 5):
+            (r, c), (ra, ca) = rib_with_descending_anterior(number, side)
+            arc, front = disks_along(r, c), disks_along(ra, ca)
+            image = image + 0.25 * arc + 0.125 * (front & ~arc)
+            anterior[f"rib_{side}_{number}"] = front & ~arc
+            i = int(np.argmax(np.abs(c - MIDLINE)))
+            seeds[("L" if side == "left" else "R") + str(number)] = (float(r[i]), float(c[i]))
+    image = image + np.random.default_rng(0).normal(0, 0.01, SHAPE)
+    masks = segment_ribs(image.astype(np.float32), SPACING, seeds, lung_mask=lung)
+    for name, front in anterior.items():
+        assert (masks[name] & front).sum() >= 0.8 * front.sum(), name
+
+
+def test_the_anterior_branch_leaving_near_the_lateral_most_point_gets_the_arc_thickness():
+    """Where the anterior part leaves the arc close to its lateral-most point, its first nodes are flat
+    (half-height at least ``flat_min_half_mm``): unless they get the arc's measured half-height
+    (``arc_lateral_mm``), their band bulges out past the arc and Sr came out 1.6x the true one here."""
+    from XrayRibLungReconLib.rib_segmentation import RibSegmentationOptions, _fill, edge_features, fit_lateral_arc
+    from XrayRibLungReconLib.ribs import measure_rib
+
+    shape, midline, half = (140, 160), 20.0, 3.0  # 1 mm pixels
+    phi = np.deg2rad(np.linspace(-90, 0, 120))
+    down = np.linspace(0, 12, 13)[1:]
+    along = np.linspace(0, 50, 50)[1:]
+    rows = np.r_[70 + 30 * np.sin(phi), 70 + down, 82 + along * np.sin(np.deg2rad(20))]  # arc, then 20 deg down
+    cols = np.r_[50 + 80 * np.cos(phi), np.full(down.shape, 130.0), 130 - along * np.cos(np.deg2rad(20))]
+    truth = disks_along(rows, cols, half, shape)
+    image = (0.3 + 0.25 * truth + np.random.default_rng(0).normal(0, 0.01, shape)).astype(np.float32)
+    options = RibSegmentationOptions()
+    name = "rib_left_5"
+    path = fit_lateral_arc(centreline_path(name, rows, cols, 5.5), edge_features(image, 1.0, options), 1.0, midline,
+                           options)
+    expected = measure_rib(truth, name, 1.0).bone_radius_px
+    assert abs(measure_rib(_fill(path, shape), name, 1.0).bone_radius_px - expected) <= 0.1 * expected

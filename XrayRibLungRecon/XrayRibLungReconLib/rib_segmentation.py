@@ -73,7 +73,8 @@ around its lateral arc by its two nearly parallel edges:
    arc (``arc_width_search``) the half-height is measured from the image instead: the edge pair along
    the normals with the best mean response over the steep nodes within ``arc_window_mm`` of the
    lateral-most point, its half-height from a fine set (``arc_search_half_mm``), its centre up to
-   ``arc_offset_mm`` off the path; this is the width ``Sr`` measures. The mask is filled between the
+   ``arc_offset_mm`` off the path; this is the width ``Sr`` measures, given to the steep nodes and (from rib 3)
+   to every node within ``arc_lateral_mm`` of the lateral-most column. The mask is filled between the
    two edges (quadrilaterals between consecutive path steps, round joins at the kept nodes).
 
 Lengths are in mm and converted with the pixel spacing, so results do not depend on
@@ -104,7 +105,7 @@ class RibSegmentationOptions:
     """Parameters of rib segmentation; lengths in mm, angles in degrees."""
 
     background_sigma_mm: float = 12.0  # removed background (soft tissue, lung density)
-    edge_sigma_mm: float = 1.2  # scale of the rib edges
+    edge_sigma_mm: float = 1.0  # scale of the rib edges (1.2 blurred the arcs' edges together: Dice, Sr worse)
     contrast_window_mm: float = 15.0  # window of the local gradient normalisation
     half_heights_mm: tuple = (4.0, 5.5, 7.0, 8.5)  # rib half-heights tried (ribs are 8-17 mm tall in PA)
     angle_step_deg: float = 2.0  # polar angle step of the path
@@ -138,13 +139,14 @@ class RibSegmentationOptions:
     anterior_occupied: bool = True  # the other ribs' masks do not count as evidence for it
     anterior_step_mm: float = 4.0  # its column step
     anterior_turn_cost: float = 0.3  # cost of a 30 deg turn between steps, in bias x step length
-    anterior_angle_deg: tuple = (0.0, 65.0)  # its steps' descent below the horizontal, running medially
+    anterior_angle_deg: tuple = (0.0, 75.0)  # its steps' descent below the horizontal, running medially
     lower_rib_from: int = 6  # from this rib on the anterior part descends at least
     lower_rib_min_angle_deg: float = 25.0  # this steeply (to the costal margin)
-    anterior_bias: float = 0.35  # a step scores its response less this share of the posterior part's median
+    anterior_bias: float = 0.15  # a step scores its response less this share of the posterior part's median
+    # (the branch pays it per mm where it crosses a lower rib's mask; at 0.35 faint anterior parts were dropped)
     flat_within_deg: float = 45.0  # a path step this close to the horizontal sees the rib's flat side
     flat_min_half_mm: float = 6.5  # there the mask's half-height is at least this (posterior, anterior parts)
-    edge_on_max_half_mm: float = 5.0  # steeper (the lateral arc, seen edge on), at most this
+    edge_on_max_half_mm: float = 4.5  # steeper (the lateral arc, seen edge on), at most this (CT: Sr 2.5-6 mm)
     junction_below_seed: float = 0.45  # the branch leaves the arc at most this x lateral reach below the seed
     junction_above_seed_mm: float = 12.0  # and at most this far above it (a jittered click on a rib 8-15 mm tall)
     arc_width_search: bool = True  # the lateral arc's half-height measured from the image (fine search)
@@ -152,6 +154,8 @@ class RibSegmentationOptions:
     arc_window_mm: float = 12.0  # over the steep nodes this close (rows) to the lateral-most point
     arc_offset_mm: float = 3.0  # the rib's centre there may lie this far off the path (0: centred on it)
     arc_min_half_mm: float = 2.0  # the arc's measured half-height: at least this, at most edge_on_max_half_mm
+    arc_lateral_mm: float = 10.0  # the fill gives it also to the nodes this close (columns) to the lateral-most one
+    arc_lateral_from: int = 2  # on the ribs after this one (ribs 1-2 turn at their lateral-most point)
     lower_arc_from: int = 9  # from this rib on the lateral arc runs on longer below the click
     lower_arc_below_seed_deg: float = 25.0  # arc_below_seed_deg for those ribs
     floating_ribs_from: int = 11  # ribs 11-12 end free at their lateral tip: no anterior part, slim to the end
@@ -926,7 +930,7 @@ def arc_edge_pair_px(path: RibPath, features, spacing_mm: float, midline: float,
     sign = _side_sign(parse_rib_name(path.name)[0])
     lateral = _lateral_index(path, midline, sign)
     close = np.abs(path.rows - path.rows[lateral]) <= options.arc_window_mm / spacing_mm
-    near = _arc_nodes(path, spacing_mm, midline, options) & path.keep & close
+    near = _arc_nodes(path, spacing_mm, midline, options, outer=False) & path.keep & close
     if not near.any():
         return None
     halves, step = _arc_search_halves_px(spacing_mm, options)
@@ -965,7 +969,8 @@ def _pooled_edge_pair(features, rows, cols, normals, halves, max_offset_px, step
 def fit_lateral_arc(path: RibPath, features, spacing_mm: float, midline: float, options) -> RibPath:
     """Sets the path's fill half-heights (``fill_half_heights``), the steep nodes (the lateral arc) given
     the half-height measured there (``arc_edge_pair_px``: the rib's thickness edge on, what ``Sr`` measures)
-    instead of the bound ``edge_on_max_half_mm`` (and a floating rib's lateral end, ``_arc_nodes``). The nodes
+    instead of the bound ``edge_on_max_half_mm`` (and a floating rib's lateral end and the nodes close to the
+    lateral-most column, ``_arc_nodes``). The nodes
     stay where they are (moving them onto the centre found cost Dice on the reference CT; moving only those
     near the lateral-most point did not lower the Sr error). Changes and returns ``path``."""
     halves = fill_half_heights(path, spacing_mm, options)
@@ -976,14 +981,23 @@ def fit_lateral_arc(path: RibPath, features, spacing_mm: float, midline: float, 
     return path
 
 
-def _arc_nodes(path: RibPath, spacing_mm: float, midline: float, options) -> np.ndarray:
+def _arc_nodes(path: RibPath, spacing_mm: float, midline: float, options, outer: bool = True) -> np.ndarray:
     """Bool per node: given the arc's measured half-height. The steep nodes (``_steep``), and on a floating
     rib (``meta['floating']``) every node within ``arc_window_mm`` rows of its lateral-most point: ribs 11-12
-    are slim and end in a tip, their end is not the 12-15 mm tall flat side ``flat_min_half_mm`` assumes."""
+    are slim and end in a tip, their end is not the 12-15 mm tall flat side ``flat_min_half_mm`` assumes.
+    With ``outer`` (the fill, not the measurement), on the ribs after ``arc_lateral_from`` (2) also every node
+    within ``arc_lateral_mm`` (10) columns of the lateral-most one: where the anterior branch leaves the arc
+    near its lateral-most point, the branch's first flat nodes (``flat_min_half_mm``, 6.5 mm) bulged out past
+    the arc's outer edge, and ``Sr`` was measured on that bulge (on the reference CT up to 2x the true one).
+    Ribs 1-2 turn at their lateral-most point in PA; there the row runs along the rib and the bound stays."""
     arc = _steep(path, options)
+    sign = _side_sign(parse_rib_name(path.name)[0])
+    lateral = _lateral_index(path, midline, sign)
+    near_rows = np.abs(path.rows - path.rows[lateral]) <= options.arc_window_mm / spacing_mm
     if path.meta.get("floating"):
-        lateral = _lateral_index(path, midline, _side_sign(parse_rib_name(path.name)[0]))
-        arc = arc | (np.abs(path.rows - path.rows[lateral]) <= options.arc_window_mm / spacing_mm)
+        arc = arc | near_rows
+    elif outer and options.arc_lateral_mm > 0 and parse_rib_name(path.name)[1] > options.arc_lateral_from:
+        arc = arc | (sign * (path.cols[lateral] - path.cols) <= options.arc_lateral_mm / spacing_mm)
     return arc
 
 
