@@ -1116,9 +1116,9 @@ def lung_support_meshes(fields: dict[str, np.ndarray], hull: vtkPolyData, frame:
     margin_mm = options.bottom_margin_mm if lateral_lung_mask is None else options.bottom_margin_lateral_mm
     margin_px = None if margin_mm is None else margin_mm / frame.spacing_mm
     field_rows = np.any([mask_on_grid(fields[side], frame, grid, "pa").any(axis=1) for side in SIDES], axis=0)
-    below = np.nonzero(field_rows)[0]
-    if below.size:  # the posterior recess reaches below the fields
-        field_rows[below.max():below.max() + 1 + int(round((margin_mm or 0.0) / grid.voxel_mm))] = True
+    bottom = np.nonzero(field_rows)[0].max(initial=-1)
+    if bottom >= 0:  # the posterior recess reaches below the fields
+        field_rows[bottom:bottom + 1 + int(round((margin_mm or 0.0) / grid.voxel_mm))] = True
     cage = cage_over_fields(hull_mask(hull, grid), field_rows, int(round(descent_mm / grid.voxel_mm)))
     posterior_down = options.extend_down and options.posterior_down_fraction > 0
     extend = options.extend_down and lateral_lung_mask is not None and not posterior_down
