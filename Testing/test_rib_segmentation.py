@@ -197,22 +197,28 @@ def rib_with_flat_anterior(number, side):
     return (rows, cols), (rows[-1] + along * np.sin(np.deg2rad(10)), cols[-1] - sign * along * np.cos(np.deg2rad(10)))
 
 
-def test_the_anterior_part_is_followed_medially_from_the_arc():
-    """The polar path about the medial end cannot follow a nearly horizontal anterior part leaving a
-    low arc (its slope limit; without the branch the anterior recall of ribs 3-4 here is 0)."""
+def segmented_anterior_phantom(rib_centre_lines, front_brightness: float):
+    """Ribs 2-5 on both sides, arcs 0.25 bright and anterior parts ``front_brightness``, segmented from a seed
+    at each arc's lateral-most point: (masks, {name: the anterior part's pixels off the arc})."""
     lung = lung_pair(half_height=60, half_width=32)
     image = chest_image(lung)
     anterior, seeds = {}, {}
     for side in ("left", "right"):
         for number in (2, 3, 4, 5):
-            (r, c), (ra, ca) = rib_with_flat_anterior(number, side)
+            (r, c), (ra, ca) = rib_centre_lines(number, side)
             arc, front = disks_along(r, c), disks_along(ra, ca)
-            image = image + 0.25 * (arc | front)
+            image = image + 0.25 * arc + front_brightness * (front & ~arc)
             anterior[f"rib_{side}_{number}"] = front & ~arc
             i = int(np.argmax(np.abs(c - MIDLINE)))
             seeds[("L" if side == "left" else "R") + str(number)] = (float(r[i]), float(c[i]))
     image = image + np.random.default_rng(0).normal(0, 0.01, SHAPE)
-    masks = segment_ribs(image.astype(np.float32), SPACING, seeds, lung_mask=lung)
+    return segment_ribs(image.astype(np.float32), SPACING, seeds, lung_mask=lung), anterior
+
+
+def test_the_anterior_part_is_followed_medially_from_the_arc():
+    """The polar path about the medial end cannot follow a nearly horizontal anterior part leaving a
+    low arc (its slope limit; without the branch the anterior recall of ribs 3-4 here is 0)."""
+    masks, anterior = segmented_anterior_phantom(rib_with_flat_anterior, front_brightness=0.25)
     for side in ("left", "right"):
         for number in (3, 4):
             name = f"rib_{side}_{number}"
@@ -531,19 +537,7 @@ def test_a_faint_anterior_part_is_followed_across_the_posterior_part_of_the_rib_
     no evidence: the branch pays ``anterior_bias`` per mm there and must still carry on beyond it (the
     reference CT's anterior parts of ribs 2-5 cross one or two posterior parts). With a bias of 0.35 of the
     posterior part's median response rib 2's anterior part was dropped (recall 0 here)."""
-    lung = lung_pair(half_height=60, half_width=32)
-    image = chest_image(lung)
-    anterior, seeds = {}, {}
-    for side in ("left", "right"):
-        for number in (2, 3, 4, 5):
-            (r, c), (ra, ca) = rib_with_descending_anterior(number, side)
-            arc, front = disks_along(r, c), disks_along(ra, ca)
-            image = image + 0.25 * arc + 0.125 * (front & ~arc)
-            anterior[f"rib_{side}_{number}"] = front & ~arc
-            i = int(np.argmax(np.abs(c - MIDLINE)))
-            seeds[("L" if side == "left" else "R") + str(number)] = (float(r[i]), float(c[i]))
-    image = image + np.random.default_rng(0).normal(0, 0.01, SHAPE)
-    masks = segment_ribs(image.astype(np.float32), SPACING, seeds, lung_mask=lung)
+    masks, anterior = segmented_anterior_phantom(rib_with_descending_anterior, front_brightness=0.125)
     for name, front in anterior.items():
         assert (masks[name] & front).sum() >= 0.8 * front.sum(), name
 
