@@ -334,7 +334,7 @@ class XrayRibLungReconLogic(ScriptedLoadableModuleLogic):
 
         frame = self._frameOf(lateralNode, LATERAL)
         lateral = mrml.radiographFromVolumeNode(lateralNode, LATERAL)
-        rows = ribMeasurements.outermost_rows() if ribMeasurements is not None else None
+        rows = ribMeasurements.posterior_rows() if ribMeasurements is not None else None
         points = propose_lateral_points_or_ladder(lateral.pixels, frame.spacing_mm, rows,
                                                   warn=lambda message: self._log(message, logging.WARNING))
         pointsNode = mrml.pointsToMarkupsNode(points, frame, LATERAL, lateralNode.GetScene(), "Lateral points",

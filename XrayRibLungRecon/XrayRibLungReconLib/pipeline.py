@@ -233,7 +233,7 @@ def stage_lateral_borders(result: Reconstruction, inputs: ReconstructionInputs, 
         from .lateral_border_points import propose_lateral_points_or_ladder
 
         result.lateral_points = propose_lateral_points_or_ladder(result.lateral.pixels, result.frame.spacing_mm,
-                                                                 result.measurements.outermost_rows(),
+                                                                 result.measurements.posterior_rows(),
                                                                  warn=result.warnings.append)
         result.sources["lateral points"] = AUTOMATIC
     result.borders = lateral_borders(result.lateral_points, result.frame.lateral_shape)

@@ -87,6 +87,12 @@ class RibMeasurements:
         """Each measured rib's lateral-most row (px): where its arc meets the chest wall."""
         return {name: rib.outermost_px[0] for name, rib in self.ribs.items()}
 
+    def posterior_rows(self) -> dict[str, int]:
+        """Each measured rib's row beside the spine (px): its posterior part's innermost pixel. The rib's back
+        lies there, at the height of its rear border point in the lateral view (``P<n>``); its lateral-most
+        row lies 30-50 mm lower."""
+        return {name: rib.innermost_posterior_px[0] for name, rib in self.ribs.items()}
+
     def to_dict(self) -> dict:
         s = self.spacing_mm
         ribs = {}
