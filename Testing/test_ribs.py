@@ -55,7 +55,7 @@ def test_known_measurements():
     assert document["ribs"]["rib_left_2"]["R_mm"] == pytest.approx(37.75)
     assert document["inter_rib_distances"]["left_1_2"]["mm"] == pytest.approx(12.5)
     # the lateral points' rows: the rib's back beside the spine (its bar, rows 45-52), not its arc's middle
-    assert 45 <= result.posterior_rows()["rib_left_2"] < 45 + 8 and result.outermost_rows()["rib_left_2"] == 65
+    assert 45 <= result.posterior_rows()["rib_left_2"] < 45 + 8 and rib.outermost_px[0] == 65
 
 
 def test_a_rib_whose_anterior_part_rises_keeps_its_posterior_innermost_pixel():

@@ -83,10 +83,6 @@ class RibMeasurements:
     def rbar_mm(self) -> float:
         return self.rbar_px * self.spacing_mm
 
-    def outermost_rows(self) -> dict[str, int]:
-        """Each measured rib's lateral-most row (px): where its arc meets the chest wall."""
-        return {name: rib.outermost_px[0] for name, rib in self.ribs.items()}
-
     def posterior_rows(self) -> dict[str, int]:
         """Each measured rib's row beside the spine (px): its posterior part's innermost pixel. The rib's back
         lies there, at the height of its rear border point in the lateral view (``P<n>``); its lateral-most
