@@ -195,7 +195,7 @@ def test_surface_voxelization_adds_the_shell_the_surface_crosses():
     """Every voxel the sphere's surface crosses is added, and nothing farther than a voxel's half-diagonal."""
     shape, voxel, centre, radius = (40, 50, 30), 1.0, np.array((-25.0, -15.0, -20.0)), 8.0
     inside = lung_mask_volume(sphere(tuple(centre), radius), shape, voxel, surface=False)
-    filled = lung_mask_volume(sphere(tuple(centre), radius), shape, voxel)
+    filled = lung_mask_volume(sphere(tuple(centre), radius), shape, voxel, surface=True)
     distance = np.linalg.norm(np.argwhere(filled) - ras_to_volume_index(centre, voxel), axis=1)
     assert np.all(filled[inside]) and filled.sum() > inside.sum() * 1.15
     assert distance.max() <= radius + 0.5 * math.sqrt(3) + 0.05
@@ -213,7 +213,7 @@ def test_lung_mask_agrees_with_the_vtk_stencil():
         mesh = sphere(centre, radius)
         mine = lung_mask_volume(mesh, shape, 1.0, surface=False)
         assert np.count_nonzero(mine ^ voxelize_mesh(mesh, shape, 1.0)) <= 0.01 * max(np.count_nonzero(mine), 1)
-    assert not lung_mask_volume(sphere((-60.0, -5.0, -5.0), 4.0), shape, 1.0).any()  # outside the volume
+    assert not lung_mask_volume(sphere((-60.0, -5.0, -5.0), 4.0), shape, 1.0, surface=True).any()  # outside the volume
 
 
 def test_lung_mask_bad_meshes():

@@ -23,7 +23,7 @@ Lung masks that clip the volume (the table says which):
 - ``hull``: stand-in, the paper's plain construction done here as voxels: the true PA lung field
   (``truth_masks['lung_mask_pa']``) extruded along A, intersected with the true lateral lung field
   (``truth_masks['lung_mask_lateral']``) extruded along R; turned into a mesh (marching cubes) and
-  voxelized back by ``lung_mask_volume`` (with ``surface=CLIP_SURFACE``, as the pipeline clips);
+  voxelized back by ``lung_mask_volume`` (with its default ``surface``, as the pipeline clips);
 - ``hull-any``: the same with the PA mask of any lung on the ray (``lung_mask_pa_any``): what the
   construction could cover if the PA field included the lung behind the heart and diaphragm;
 - ``truth``: the CT's own lungs (``lungs_3d``), an upper bound.
@@ -201,7 +201,7 @@ def child(args) -> None:
     from vtkmodules.vtkIOXML import vtkXMLPolyDataReader
 
     from XrayRibLungReconLib.geometry import ImageFrame
-    from XrayRibLungReconLib.volume_recon import CLIP_SURFACE, clip_volume, lung_mask_volume, reconstruct_volume
+    from XrayRibLungReconLib.volume_recon import clip_volume, lung_mask_volume, reconstruct_volume
 
     data = np.load(args.child)
     frame = ImageFrame.from_dict(json.loads(str(data["frame"])))
@@ -214,7 +214,7 @@ def child(args) -> None:
     start = time.perf_counter()
     volume = reconstruct_volume(pa, lateral, frame, VOXEL_MM, args.method)
     recon_s = time.perf_counter() - start
-    mask = lung_mask_volume(mesh, volume.shape, VOXEL_MM, surface=CLIP_SURFACE)
+    mask = lung_mask_volume(mesh, volume.shape, VOXEL_MM)
     clipped = clip_volume(volume, mask)
     total_s = time.perf_counter() - start
     peak_mb = peak_rss_mb()
@@ -268,7 +268,6 @@ def upsampled_pair(sim, factor: int):
 def score_case(ct, spacing, rotation, noise, methods, rows_out):
     from XrayRibLungReconLib.simulation import SimulationSettings, simulate
     from XrayRibLungReconLib.volume_recon import (
-        CLIP_SURFACE,
         ReconOptions,
         clip_volume,
         line_integral_rows,
@@ -283,11 +282,11 @@ def score_case(ct, spacing, rotation, noise, methods, rows_out):
     lungs = fit_shape(sim.lungs_3d, shape) > 0
     gamma = line_integral_rows(sim.pa.pixels, sim.lateral.pixels, sim.frame, VOXEL_MM, ReconOptions()).gamma
     meshes, failures = lungs3d_meshes(sim)
-    masks = {name: lung_mask_volume(mesh, shape, VOXEL_MM, surface=CLIP_SURFACE) for name, mesh in meshes.items()}
+    masks = {name: lung_mask_volume(mesh, shape, VOXEL_MM) for name, mesh in meshes.items()}
     hull_mesh = mask_to_mesh(plain_hull_mask(sim, shape, VOXEL_MM), VOXEL_MM)
-    masks["hull"] = lung_mask_volume(hull_mesh, shape, VOXEL_MM, surface=CLIP_SURFACE)
+    masks["hull"] = lung_mask_volume(hull_mesh, shape, VOXEL_MM)
     any_mesh = mask_to_mesh(plain_hull_mask(sim, shape, VOXEL_MM, "lung_mask_pa_any"), VOXEL_MM)
-    masks["hull-any"] = lung_mask_volume(any_mesh, shape, VOXEL_MM, surface=CLIP_SURFACE)
+    masks["hull-any"] = lung_mask_volume(any_mesh, shape, VOXEL_MM)
     masks["truth"] = lungs
     case = f"{spacing:.1f}mm rot {rotation:g} noise {noise:g}"
     print(f"\n{case}: PA {sim.pa.shape[1]}x{sim.pa.shape[0]} px, volume {shape}, estimated display gamma "

@@ -482,7 +482,7 @@ class XrayRibLungReconLogic(ScriptedLoadableModuleLogic):
         volume-rendered in the 3D view. Returns ``(volumeNode, clippedNode)``."""
         import vtk
 
-        from .volume_recon import CLIP_SURFACE, clip_volume, lung_mask_volume, reconstruct_volume
+        from .volume_recon import clip_volume, lung_mask_volume, reconstruct_volume
 
         frame = self._frameOf(paNode, PA)
         pa = mrml.radiographFromVolumeNode(paNode, PA)
@@ -496,8 +496,7 @@ class XrayRibLungReconLogic(ScriptedLoadableModuleLogic):
                 raise InputImageError("reconstruct the lungs first: a lung model is missing")
             append.AddInputData(node.GetPolyData())
         append.Update()
-        mask = lung_mask_volume(append.GetOutput(), volume.shape, float(voxelMm), surface=CLIP_SURFACE)
-        clipped = clip_volume(volume, mask)
+        clipped = clip_volume(volume, lung_mask_volume(append.GetOutput(), volume.shape, float(voxelMm)))
         scene = paNode.GetScene()
         volumeNode = mrml.frameVolumeToNode(volume, voxelMm, scene, "Two-view volume", volumeNode)
         clippedNode = mrml.frameVolumeToNode(clipped, voxelMm, scene, "Volume clipped to the lungs", clippedNode)

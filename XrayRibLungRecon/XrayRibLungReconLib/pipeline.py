@@ -279,13 +279,13 @@ def stage_lungs(result: Reconstruction, inputs: ReconstructionInputs, original_l
 
 
 def stage_volume(result: Reconstruction, progress):
-    from .volume_recon import CLIP_SURFACE, clip_volume, lung_mask_volume, reconstruct_volume
+    from .volume_recon import clip_volume, lung_mask_volume, reconstruct_volume
 
     kwargs = {} if result.options.volume_method is None else {"method": result.options.volume_method}
     v = result.options.voxel_mm
     result.volume = reconstruct_volume(result.pa.pixels, result.lateral.pixels, result.frame, voxel_mm=v,
                                        progress=progress, **kwargs)
-    mask = lung_mask_volume(result.lungs.merged(), result.volume.shape, v, surface=CLIP_SURFACE)
+    mask = lung_mask_volume(result.lungs.merged(), result.volume.shape, v)
     result.volume_clipped = clip_volume(result.volume, mask)
 
 

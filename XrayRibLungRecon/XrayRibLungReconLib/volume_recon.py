@@ -463,10 +463,10 @@ def voxelize_closed_mesh(mesh, shape, voxel_mm: float) -> np.ndarray:
 
 
 SURFACE_SAMPLE_VOXELS = 0.5  # triangle sampling step of the surface voxelization (voxels)
-CLIP_SURFACE = False  # the clipping mask (pipeline, Slicer logic): lung_mask_volume's ``surface``. The paper fills the
-#   surface voxels too; our lungs' surface already lies outside their support (lungs3d.LEVEL_WITH_LATERAL), so that
-#   shell adds non-lung: from the true 2D inputs (4 settings) precision 84.4-87.0 % -> 86.0-88.5 % without it,
-#   coverage 85.1-90.7 % -> 83.5-89.3 %
+CLIP_SURFACE = False  # lung_mask_volume's default ``surface`` (the pipeline's and Slicer's clipping mask). The paper
+#   fills the surface voxels too; our lungs' surface already lies outside their support (lungs3d.LEVEL_WITH_LATERAL),
+#   so that shell adds non-lung: from the true 2D inputs (4 settings) precision 84.4-87.0 % -> 86.0-88.5 % without
+#   it, coverage 85.1-90.7 % -> 83.5-89.3 %
 
 
 def surface_voxels(mesh, shape, voxel_mm: float) -> np.ndarray:
@@ -490,11 +490,11 @@ def surface_voxels(mesh, shape, voxel_mm: float) -> np.ndarray:
     return mask
 
 
-def lung_mask_volume(lung_mesh, shape, voxel_mm: float, surface: bool = True) -> np.ndarray:
+def lung_mask_volume(lung_mesh, shape, voxel_mm: float, surface: bool = CLIP_SURFACE) -> np.ndarray:
     """Filled bool frame mask ``[i, j, k]`` of ``shape`` of the closed lung mesh (``vtkPolyData``
-    in frame RAS mm, or a list of them, e.g. one per lung): the paper's filled surface
-    voxelization, i.e. the voxels whose centre lies inside plus (``surface``) every voxel the
-    surface passes through, so no lung voxel at the boundary is clipped away."""
+    in frame RAS mm, or a list of them, e.g. one per lung): the voxels whose centre lies inside,
+    plus with ``surface`` (the paper's filled surface voxelization; off by default, ``CLIP_SURFACE``)
+    every voxel the surface passes through, so no lung voxel at the boundary is clipped away."""
     from vtkmodules.vtkCommonDataModel import vtkPolyData
 
     v = check_spacing(voxel_mm, "voxel spacing")[0]
