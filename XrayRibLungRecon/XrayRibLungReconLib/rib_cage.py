@@ -57,7 +57,7 @@ from scipy import ndimage
 
 from .errors import GeometryError, MaskError
 from .geometry import ImageFrame
-from .ribs import parse_rib_name
+from .ribs import parse_rib_name, rib_name
 
 NUMBER_OF_RIBS = 12
 STEP_NAMES = ("trim_anterior", "anchor_lateral", "translate_rings_to_edges", "fit_rings_between_edges",
@@ -818,7 +818,7 @@ def estimate_rotation(outlines: dict, borders: dict, frame: ImageFrame,
     per_rib, spine_r = {}, []
     numbers = sorted({parse_rib_name(name)[1] for name in outlines})
     for number in numbers:
-        pair = [outlines.get(f"rib_{side}_{number}") for side in ("left", "right")]
+        pair = [outlines.get(rib_name(side, number)) for side in ("left", "right")]
         if any(outline is None for outline in pair) or front_border_reaches(borders, pair[0].name) is False:
             continue
         depths = _pair_depths(pair, borders, frame, number)
@@ -989,16 +989,16 @@ def patient_rotation(options: RibCageOptions, outlines: dict, borders: dict, fra
     """The ``PatientRotation`` that ``options.rotation`` asks for (None for ``"none"``)."""
     if options.rotation == "none":
         return None
-    if options.rotation == "from_pa":
-        return estimate_rotation(outlines, borders, frame, options.rotation_reference)
-    # its axis (the spine's R) only labels the frame
     estimate = estimate_rotation(outlines, borders, frame, options.rotation_reference)
+    if options.rotation == "from_pa":
+        return estimate
+    # a given angle: the estimate's axis (the spine's R) only labels the frame
     return PatientRotation(float(options.rotation), estimate.centre_r_mm, {}, "given")
 
 
 def _partner_name(name: str) -> str:
     side, number = parse_rib_name(name)
-    return f"rib_{'right' if side == 'left' else 'left'}_{number}"
+    return rib_name("right" if side == "left" else "left", number)
 
 
 def _fit_depths(aligned: dict, borders: dict, frame: ImageFrame, rbar_px: float, options: RibCageOptions,

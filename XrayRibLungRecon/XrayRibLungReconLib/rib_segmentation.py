@@ -991,13 +991,13 @@ def _arc_nodes(path: RibPath, spacing_mm: float, midline: float, options, outer:
     the arc's outer edge, and ``Sr`` was measured on that bulge (on the reference CT up to 2x the true one).
     Ribs 1-2 turn at their lateral-most point in PA; there the row runs along the rib and the bound stays."""
     arc = _steep(path, options)
-    sign = _side_sign(parse_rib_name(path.name)[0])
+    side, number = parse_rib_name(path.name)
+    sign = _side_sign(side)
     lateral = _lateral_index(path, midline, sign)
-    near_rows = np.abs(path.rows - path.rows[lateral]) <= options.arc_window_mm / spacing_mm
     if path.meta.get("floating"):
-        arc = arc | near_rows
-    elif outer and options.arc_lateral_mm > 0 and parse_rib_name(path.name)[1] > options.arc_lateral_from:
-        arc = arc | (sign * (path.cols[lateral] - path.cols) <= options.arc_lateral_mm / spacing_mm)
+        return arc | (np.abs(path.rows - path.rows[lateral]) <= options.arc_window_mm / spacing_mm)
+    if outer and options.arc_lateral_mm > 0 and number > options.arc_lateral_from:
+        return arc | (sign * (path.cols[lateral] - path.cols) <= options.arc_lateral_mm / spacing_mm)
     return arc
 
 
