@@ -40,7 +40,9 @@ def test_split_lungs_refuses_an_empty_or_single_lung_mask(mask):
 
 
 def _radiograph(shape, spacing, view=PA):
-    return Radiograph(np.random.default_rng(0).random(shape).astype(np.float32), (spacing, spacing), view, "test")
+    """Noise of ``shape``, a different picture per view (the same picture twice is refused as a pair)."""
+    seed = 0 if view == PA else 1
+    return Radiograph(np.random.default_rng(seed).random(shape).astype(np.float32), (spacing, spacing), view, "test")
 
 
 def test_masks_and_csv_points_on_the_original_image_map_to_the_frame(tmp_path):

@@ -204,8 +204,9 @@ def run_check(args) -> int:
 
 
 def _load_originals(args):
-    """The PA + lateral pair of ``args`` as loaded (before resampling to the frame)."""
-    from .radiograph import LATERAL, PA, load_radiograph
+    """The PA + lateral pair of ``args`` as loaded (before resampling to the frame); the PA picture given twice is
+    refused here, before any stage (whose failure would name the lateral's odd appearance as the cause)."""
+    from .radiograph import LATERAL, PA, check_distinct_views, load_radiograph
 
     def given(value, fallback):
         return fallback if value is None else value
@@ -213,6 +214,7 @@ def _load_originals(args):
     pa = load_radiograph(args.pa, PA, spacing_mm=given(args.pa_spacing, args.spacing), invert=args.invert)
     lateral = load_radiograph(args.lateral, LATERAL, spacing_mm=given(args.lateral_spacing, args.spacing),
                               invert=args.invert, flip_columns=args.flip_lateral)
+    check_distinct_views(pa, lateral)
     return pa, lateral
 
 

@@ -211,7 +211,7 @@ def radiographFromVolumeNode(node, view) -> Radiograph:
         spacing_mm=(float(spacing[1]), float(spacing[0])),
         view=view,
         source=f"volume node '{name}'",
-    )
+    ).burned_in_masked()
 
 
 def frameVolumeToNode(volume_ijk_array, voxel_mm, scene, name, node=None, labelmap=False):

@@ -20,7 +20,7 @@ import numpy as np
 from . import __version__
 from .errors import GeometryError, MaskError
 from .geometry import ImageFrame, common_spacing, resample_mask
-from .radiograph import LATERAL, PA, Radiograph
+from .radiograph import LATERAL, PA, Radiograph, check_distinct_views
 
 GIVEN, AUTOMATIC = "given", "automatic"
 STAGES = ("lung fields", "rib masks", "rib measurements", "lateral borders", "rib cage", "lungs", "volume")
@@ -89,12 +89,13 @@ class Reconstruction:
 
 def place_pair(pa: Radiograph, lateral: Radiograph, options: ReconstructionOptions):
     """Both views resampled to the common spacing (not finer than ``options.finest_spacing_mm``):
-    ``(pa, lateral, frame, lateral_used, alignment)``.
+    ``(pa, lateral, frame, lateral_used, alignment)``. The PA picture given twice is refused.
 
     Without a given lateral offset the offset and scale between the exposures are estimated
     from the images; a trusted estimate corrects the lateral spacing (``lateral_used``) and
     sets the frame's offset, an untrusted one is reported and not applied.
     """
+    check_distinct_views(pa, lateral)
     spacing = common_spacing(pa.spacing_mm, lateral.spacing_mm, options.common_spacing_mm)
     if options.common_spacing_mm is None and options.finest_spacing_mm is not None:
         spacing = max(spacing, options.finest_spacing_mm)

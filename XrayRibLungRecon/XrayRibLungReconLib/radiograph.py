@@ -86,6 +86,25 @@ class Radiograph:
         return replace(self, pixels=self.pixels[:, ::-1], history=self.history + ["mirrored left-right on request"],
                        warnings=list(self.warnings))
 
+    def burned_in_masked(self) -> Radiograph:
+        """This radiograph with a bright frame (collimation, padding) and burned-in text or markers painted over
+        (``burned_in_masks``): a frame takes the image's dark background, a label the median of its surroundings,
+        so neither sets the intensity range the stages normalise to nor encloses the air outside the body. The
+        radiograph itself when there is neither."""
+        frame, labels = burned_in_masks(self.pixels)
+        if not frame.any() and not labels.any():
+            return self
+        pixels = self.pixels.copy()
+        notes = []
+        if frame.any():
+            pixels[frame] = np.percentile(self.pixels[~frame], 0.5)
+            notes.append(f"a bright frame ({100 * frame.mean():.1f} % of the image)")
+        if labels.any():
+            pixels = _painted_over(pixels, labels)
+            notes.append(f"burned-in labels ({int(labels.sum())} px)")
+        return replace(self, pixels=pixels, history=self.history + [f"painted over {' and '.join(notes)}"],
+                       warnings=list(self.warnings))
+
     def resampled(self, spacing_mm: float) -> Radiograph:
         """A copy resampled to an isotropic ``spacing_mm`` (top-left edge kept)."""
         if self.is_at_spacing(spacing_mm):
@@ -97,6 +116,83 @@ class Radiograph:
                            warnings=list(self.warnings))
         except InputImageError as exc:
             raise InputImageError(f"after resampling to {spacing_mm:g} mm: {exc}") from exc
+
+
+SATURATED_SHARE = 0.02  # a pixel within this share of the range below the maximum is saturated (JPEG keeps ~1 %)
+FRAME_LINE_SHARE = 0.9  # an edge row or column belongs to a bright frame when this share of it is saturated
+FRAME_MAX_SHARE = 0.25  # a frame is at most this share of the image's height or width thick
+LABEL_MAX_SHARE = 0.02  # a burned-in label (text, a side marker) covers at most this share of the image
+LABEL_MIN_PX = 12  # ... and at least this many pixels (a letter's strokes; single saturated pixels are noise)
+LABEL_PLATEAU = 0.005  # ... its core is flat at the maximum (within this share of the range; anatomy rolls off)
+LABEL_JUMP = 0.25  # ... and it stands this share of the range above its surroundings (text on air or soft tissue)
+LABEL_HALO_PX = 2  # JPEG ringing around a label, painted over with it
+
+
+def _bright_frame(pixels: np.ndarray, saturated: np.ndarray, step: float) -> np.ndarray:
+    """Bool mask of the edge rows and columns, from each side inward, that are at least ``FRAME_LINE_SHARE``
+    saturated (a collimator's unexposed band or white padding) and end in a step: the next line's median is
+    ``step`` below the maximum (a ramp or bright anatomy fades out). None on a side where the saturated lines
+    reach ``FRAME_MAX_SHARE`` of the image."""
+    frame = np.zeros(saturated.shape, bool)
+    high = float(pixels.max())
+    for axis in (0, 1):
+        share = saturated.mean(axis=1 - axis)
+        limit = int(FRAME_MAX_SHARE * saturated.shape[axis])
+        for order in (np.arange(limit), saturated.shape[axis] - 1 - np.arange(limit)):
+            depth = int(np.cumprod(share[order] >= FRAME_LINE_SHARE).sum())
+            if depth == 0 or depth == limit:  # none, or saturated that deep in: bright anatomy, not a frame
+                continue
+            inside = np.take(pixels, order[depth], axis=axis)
+            if np.median(inside) > high - step:
+                continue
+            if axis == 0:
+                frame[order[:depth], :] = True
+            else:
+                frame[:, order[:depth]] = True
+    return frame
+
+
+def burned_in_masks(pixels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(bright frame, burned-in labels): bool masks of what is not anatomy on a bone-bright radiograph. Labels are
+    small saturated blobs whose core is flat at the maximum and that stand out sharply from their surroundings
+    (clipped anatomy, e.g. the shoulders of a lateral view, rolls off into bright surroundings and is kept)."""
+    from scipy import ndimage
+
+    low, high = float(pixels.min()), float(pixels.max())
+    span = high - low
+    empty = np.zeros(pixels.shape, bool)
+    if span <= 0:
+        return empty, empty
+    saturated = pixels >= high - SATURATED_SHARE * span
+    frame = _bright_frame(pixels, saturated, LABEL_JUMP * span)
+    components, count = ndimage.label(saturated & ~frame, np.ones((3, 3), bool))
+    labels = empty.copy()
+    for index, box in enumerate(ndimage.find_objects(components), start=1):
+        grown = tuple(slice(max(0, s.start - 4), s.stop + 4) for s in box)
+        blob = components[grown] == index
+        if not LABEL_MIN_PX <= blob.sum() <= LABEL_MAX_SHARE * pixels.size:
+            continue
+        values = pixels[grown]
+        ring = ndimage.binary_dilation(blob, iterations=3) & ~blob & (components[grown] == 0) & ~frame[grown]
+        if (not ring.any() or np.median(values[blob]) < high - LABEL_PLATEAU * span
+                or np.median(values[ring]) > high - LABEL_JUMP * span):
+            continue
+        labels[grown] |= ndimage.binary_dilation(blob, iterations=LABEL_HALO_PX)
+    return frame, labels & ~frame
+
+
+def _painted_over(pixels: np.ndarray, labels: np.ndarray) -> np.ndarray:
+    """``pixels`` with each connected label replaced by the median of the pixels just around it."""
+    from scipy import ndimage
+
+    components, _ = ndimage.label(labels, np.ones((3, 3), bool))
+    for index, box in enumerate(ndimage.find_objects(components), start=1):
+        grown = tuple(slice(max(0, s.start - 4), s.stop + 4) for s in box)
+        blob = components[grown] == index
+        ring = ndimage.binary_dilation(blob, iterations=2) & ~labels[grown]
+        window = pixels[grown]
+        window[blob] = np.median(window[ring]) if ring.any() else np.median(pixels[~labels])
+    return pixels
 
 
 def normalize_view(view: str) -> str:
@@ -168,6 +264,7 @@ def load_radiograph(path, view: str, spacing_mm=None, invert: bool = False, flip
         radiograph = radiograph.inverted()
     if flip_columns:
         radiograph = radiograph.mirrored()
+    radiograph = radiograph.burned_in_masked()
     if not invert and not flip_columns:
         radiograph.warnings.extend(appearance_warnings(radiograph))
     for message in radiograph.warnings:
@@ -396,6 +493,28 @@ def load_mask_png(path, shape=None) -> np.ndarray:
     if shape is not None and array.shape != tuple(shape):
         raise MaskError(f"mask {path} is {array.shape[1]} x {array.shape[0]} px, the image is {shape[1]} x {shape[0]}")
     return array > 0
+
+
+SAME_PICTURE_CORRELATION = 0.97  # thumbnails this alike are one picture (a PA and a lateral view: ~0.65)
+
+
+def _thumbnail(pixels: np.ndarray) -> np.ndarray:
+    """64 x 64 standardized thumbnail (zero mean, unit deviation) for comparing two pictures."""
+    from skimage.transform import resize
+
+    small = resize(pixels.astype(np.float64), (64, 64), anti_aliasing=True)
+    return (small - small.mean()) / (small.std() + 1e-12)
+
+
+def check_distinct_views(pa: Radiograph, lateral: Radiograph) -> None:
+    """Raise ``InputImageError`` when the lateral image is the PA picture again (itself, a copy or its mirror
+    image): a single view given twice cannot be reconstructed in 3D."""
+    a, b = _thumbnail(pa.pixels), _thumbnail(lateral.pixels)
+    correlation = max(float((a * b).mean()), float((a * b[:, ::-1]).mean()))
+    if correlation >= SAME_PICTURE_CORRELATION:
+        raise InputImageError(f"the lateral image {os.path.basename(lateral.source) or ''} is the same picture as the "
+                              f"PA image {os.path.basename(pa.source) or ''} (correlation {correlation:.3f}): "
+                              "a single view is not enough, give the lateral view")
 
 
 def _band_mean(image: np.ndarray, rows: tuple[float, float], cols: tuple[float, float]) -> float:
