@@ -92,3 +92,18 @@ def test_frame_shape_checked():
     frame = ImageFrame(spacing_mm=SPACING, pa_shape=(SHAPE[0], SHAPE[1] + 2), lateral_shape=(SHAPE[0], SHAPE[1] + 2))
     with pytest.raises(InputImageError, match="shape"):
         segment_lateral_lung_field(image, SPACING, pa, frame)
+
+
+def test_a_lateral_view_taller_and_offset_from_the_pa_uses_the_frame():
+    """A lateral image 20 rows taller, its content 20 rows lower (its top 20 px x 2 mm above the PA's): with the
+    frame's offset the field is the same field 20 rows down. (This failed: "the rows of both views must be
+    shared", and the 3D lungs lost the lateral field whenever the views' scales or offsets differed.)"""
+    image, lung, pa = synthetic_lateral()
+    taller = np.pad(image, ((20, 0), (0, 0)), mode="edge")
+    frame = ImageFrame(spacing_mm=SPACING, pa_shape=SHAPE, lateral_shape=taller.shape, lateral_offset_mm=20 * SPACING)
+    found = segment_lateral_lung_field(taller, SPACING, pa, frame)
+    assert found.shape == taller.shape
+    assert dice(found[20:], segment_lateral_lung_field(image, SPACING, pa)) > 0.98
+    wrong = ImageFrame(spacing_mm=SPACING, pa_shape=SHAPE, lateral_shape=taller.shape, lateral_offset_mm=-60 * SPACING)
+    with pytest.raises(MaskError, match="outside the lateral image"):
+        segment_lateral_lung_field(taller, SPACING, pa, wrong)

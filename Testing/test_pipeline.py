@@ -204,7 +204,7 @@ def test_a_lateral_exposed_higher_is_aligned_from_the_images(tmp_path):
     padded = np.pad(lateral.pixels, ((30, 0), (0, 0)), mode="edge")  # exposed 21 mm higher: its top shows more
     shifted = Radiograph(padded, lateral.spacing_mm, LATERAL, "shifted")
     save_radiograph(tmp_path / "lateral.nrrd", shifted)
-    pa_inputs = TRUE_INPUTS[:4] + TRUE_INPUTS[6:]  # the lateral lung mask belongs to the unshifted image
+    pa_inputs = TRUE_INPUTS[:4]  # the lateral lung mask and points belong to the unshifted image
     code = main(["--quiet", "reconstruct", "--pa", str(PA_FILE), "--lateral", str(tmp_path / "lateral.nrrd"),
                  *pa_inputs, "--no-volume", "--out", str(tmp_path / "out")])
     assert code == 0
@@ -213,6 +213,13 @@ def test_a_lateral_exposed_higher_is_aligned_from_the_images(tmp_path):
     assert summary["frame"]["lateral_offset_mm"] == pytest.approx(21.0, abs=1.5)
     assert any("estimated" in w for w in summary["warnings"])
     assert len(summary["ribs_reconstructed"]) >= 20
+    # the lateral stages work on the lateral's own rows: its lung field is found (it needed the PA's rows) and the
+    # automatic rear points lie at the ribs' heights, 30 rows down in this image (they were put 30 rows too high)
+    assert summary["sources"]["lateral lung field"] == "automatic"
+    proposed = json.loads((tmp_path / "out" / "lateral_borders.json").read_text())["rear"]["points_px"]
+    true_rows = {row["label"]: float(row["row"]) for row in csv.DictReader(open(TRUTH / "lateral_points.csv"))}
+    offsets = [proposed[label][0] - true_rows[label] for label in proposed if label in true_rows]
+    assert len(offsets) >= 6 and abs(np.median(offsets) - 30.0) <= 6.0
 
 
 def test_demo_runs_every_stage_on_the_sample_pair(tmp_path):

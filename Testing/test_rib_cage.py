@@ -356,3 +356,18 @@ def test_spine_ends_option_moves_the_head_forward_and_the_angle_onto_the_border(
         assert after.centres[0, 0] == pytest.approx(before.centres[0, 0])  # at the same PA column
     mean = np.mean([_mean_distance(spine.meshes[n], surfaces[n]) for n in surfaces])
     assert mean < 4.0, mean  # the synthetic ribs are rear-most at their heads, so this costs a little only
+
+
+def test_border_depth_is_read_at_the_lateral_row_of_the_same_height():
+    """The lateral image's top 20 mm above the PA's (offset +20 mm at 1 mm): PA row r lies at lateral row r + 20.
+    (The offset was applied with the wrong sign, reading the border 40 rows off.)"""
+    from XrayRibLungReconLib.lateral_borders import BorderCurve
+    from XrayRibLungReconLib.rib_cage import border_a_mm
+
+    rows = np.arange(50.0, 71.0)
+    border = BorderCurve("rear", rows, 100.0 + rows, {})  # column = 100 + lateral row
+    frame = ImageFrame(1.0, (120, 100), (140, 200), lateral_offset_mm=20.0)
+    assert float(frame.lateral_rows_of_pa_rows(35.0)) == 55.0
+    assert frame.lateral_pixel_to_ras(55.0, 0.0)[2] == pytest.approx(frame.pa_pixel_to_ras(35.0, 0.0)[2])
+    assert border_a_mm(border, 35.0, frame, tolerance_px=0.0) == pytest.approx(-(155.0 + 0.5))
+    assert np.isnan(border_a_mm(border, 55.0, frame, tolerance_px=0.0))  # lateral row 75: below the border

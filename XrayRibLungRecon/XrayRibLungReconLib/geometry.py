@@ -122,6 +122,10 @@ class ImageFrame:
         r = np.full(rows.shape, self.lateral_plane_r_mm if r_mm is None else r_mm)
         return np.stack([r, -(cols + 0.5) * s, -(rows + 0.5) * s + self.lateral_offset_mm], axis=-1)
 
+    def lateral_rows_of_pa_rows(self, rows):
+        """The lateral image rows (fractional px) at the heights of PA ``rows``: ``rows + lateral_offset_mm / s``."""
+        return np.asarray(rows, float) + self.lateral_offset_mm / self.spacing_mm
+
     def ras_to_pa_pixel(self, ras) -> np.ndarray:
         """(row, col) PA pixel positions (N x 2, fractional) of RAS points (mm)."""
         ras = np.asarray(ras, float)

@@ -225,7 +225,8 @@ def propose_lateral_points(lateral: np.ndarray, spacing_mm: float,
                            pa_rib_rows: dict | None = None) -> dict[str, tuple[float, float]]:
     """Proposed border points of the lateral image: ``{'P3': (row, col), ..., 'A1': ...}`` (px).
 
-    ``P<n>``: one rear point per rib (rows from ``pa_rib_rows`` ``{n: row}`` or a ladder of
+    ``P<n>``: one rear point per rib (rows from ``pa_rib_rows`` ``{n: row}``, each rib's height as a lateral
+    image row (``ImageFrame.lateral_rows_of_pa_rows`` of its PA row), or a ladder of
     vertebral levels from the lung apex); ``A<k>``: front points one level apart over the
     lung's upper part (above the heart and the costal margin). Raises ``InputImageError`` if
     no lung field is found, ``GeometryError`` if fewer than three rear points are found.

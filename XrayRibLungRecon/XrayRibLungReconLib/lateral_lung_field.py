@@ -83,23 +83,29 @@ def _rounded_apex(field: np.ndarray, spacing: float, middle_row: int) -> np.ndar
 
 
 def _vertical_extent(image: np.ndarray, spacing: float, pa_lung_mask, frame) -> tuple[int, int]:
-    """The apex row and the lowest row of the PA field (px); from the dark field without a PA mask."""
+    """The apex row and the lowest row of the PA field in lateral rows (px); from the dark field without a PA
+    mask. With a ``frame`` the PA rows are moved by its lateral offset (``ImageFrame.lateral_rows_of_pa_rows``),
+    so the views may differ in height; without one they must share their rows."""
     if pa_lung_mask is None:
         rows = np.nonzero(lateral_lung_field(image, spacing).any(axis=1))[0]
         return int(rows.min()), int(rows.max())
     mask = np.asarray(pa_lung_mask).astype(bool)
     if mask.ndim != 2:
         raise MaskError(f"the PA lung mask must be 2D, got shape {mask.shape}")
-    expected = tuple(frame.pa_shape) if frame is not None else None
-    if expected is not None and mask.shape != expected:
-        raise MaskError(f"the PA lung mask has shape {mask.shape} but the PA image is {expected}")
-    if mask.shape[0] != image.shape[0]:
+    if frame is not None and mask.shape != tuple(frame.pa_shape):
+        raise MaskError(f"the PA lung mask has shape {mask.shape} but the PA image is {tuple(frame.pa_shape)}")
+    if frame is None and mask.shape[0] != image.shape[0]:
         raise MaskError(f"the PA lung mask has {mask.shape[0]} rows but the lateral image {image.shape[0]}: "
-                        "the rows of both views must be shared")
+                        "the rows of both views must be shared (or give the frame)")
     rows = np.nonzero(mask.any(axis=1))[0]
     if rows.size == 0:
         raise MaskError("the PA lung mask is empty")
-    return int(rows.min()), int(rows.max())
+    top, bottom = (int(rows.min()), int(rows.max())) if frame is None else (
+        int(round(float(frame.lateral_rows_of_pa_rows(r)))) for r in (rows.min(), rows.max()))
+    if top < 0 or bottom >= image.shape[0]:
+        raise MaskError(f"the PA lung fields reach lateral rows {top}..{bottom}, outside the lateral image's "
+                        f"{image.shape[0]} rows: is the lateral view's offset right?")
+    return top, bottom
 
 
 def _filled(values: np.ndarray, window: int) -> np.ndarray:

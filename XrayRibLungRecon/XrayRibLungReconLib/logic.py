@@ -334,7 +334,8 @@ class XrayRibLungReconLogic(ScriptedLoadableModuleLogic):
 
         frame = self._frameOf(lateralNode, LATERAL)
         lateral = mrml.radiographFromVolumeNode(lateralNode, LATERAL)
-        rows = ribMeasurements.posterior_rows() if ribMeasurements is not None else None
+        rows = None if ribMeasurements is None else {
+            name: float(frame.lateral_rows_of_pa_rows(row)) for name, row in ribMeasurements.posterior_rows().items()}
         points = propose_lateral_points_or_ladder(lateral.pixels, frame.spacing_mm, rows,
                                                   warn=lambda message: self._log(message, logging.WARNING))
         pointsNode = mrml.pointsToMarkupsNode(points, frame, LATERAL, lateralNode.GetScene(), "Lateral points",

@@ -233,8 +233,9 @@ def stage_lateral_borders(result: Reconstruction, inputs: ReconstructionInputs, 
     else:
         from .lateral_border_points import propose_lateral_points_or_ladder
 
-        result.lateral_points = propose_lateral_points_or_ladder(result.lateral.pixels, result.frame.spacing_mm,
-                                                                 result.measurements.posterior_rows(),
+        rows = {name: float(result.frame.lateral_rows_of_pa_rows(row))
+                for name, row in result.measurements.posterior_rows().items()}
+        result.lateral_points = propose_lateral_points_or_ladder(result.lateral.pixels, result.frame.spacing_mm, rows,
                                                                  warn=result.warnings.append)
         result.sources["lateral points"] = AUTOMATIC
     result.borders = lateral_borders(result.lateral_points, result.frame.lateral_shape)

@@ -591,7 +591,7 @@ def fit_rings_between_edges(template: RibTemplate, outline: RibOutline, frame: I
 def border_a_mm(border, row: float, frame: ImageFrame, tolerance_px: float = np.inf) -> float:
     """A (mm) of a lateral border at PA ``row``; NaN if the border does not reach within
     ``tolerance_px`` of that row (beyond its ends the end column is used)."""
-    lateral_row = row - frame.lateral_offset_mm / frame.spacing_mm
+    lateral_row = float(frame.lateral_rows_of_pa_rows(row))
     rows = np.asarray(border.rows, float)
     if rows.size == 0 or lateral_row < rows[0] - tolerance_px or lateral_row > rows[-1] + tolerance_px:
         return float("nan")

@@ -61,8 +61,10 @@ class ViewAlignment:
 
     def describe(self) -> str:
         verdict = "applied" if self.trusted else "not trusted, not applied"
-        return (f"lateral view estimated {self.offset_mm:+.1f} mm lower and at {self.scale:.3f} x the PA scale "
-                f"from the row profiles (correlation {self.correlation:.4f}; {verdict})")
+        where = "below" if self.offset_mm >= 0 else "above"
+        return (f"lateral image's top estimated {abs(self.offset_mm):.1f} mm {where} the PA image's top, at "
+                f"{self.scale:.3f} x the PA scale, from the row profiles "
+                f"(correlation {self.correlation:.4f}; {verdict})")
 
 
 def normalized(pixels: np.ndarray) -> np.ndarray:
