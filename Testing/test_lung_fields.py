@@ -62,7 +62,8 @@ def test_every_stage_is_kept_and_refinement_does_not_hurt():
     assert dice["mediastinum"] >= dice["refined"] - 0.002  # uniform dark lung next to the spine is kept
     assert dice["closed"] >= dice["refined"] - 0.002  # these ellipses have no notch to close
     assert np.array_equal(result.stages["closed"], result.mask)
-    unclosed = lf.segment_lung_fields(radiograph, lf.LungFieldParameters(notch_closing_mm=0, apex_convex_mm=0))
+    unclosed = lf.segment_lung_fields(radiograph, lf.LungFieldParameters(notch_closing_mm=0, apex_convex_mm=0,
+                                                                         costophrenic_recess_mm=0))
     assert "closed" not in unclosed.stages and np.array_equal(unclosed.stages["mediastinum"], unclosed.mask)
     no_prior = lf.segment_lung_fields(radiograph, lf.LungFieldParameters(right_mediastinum_mm=0, left_mediastinum_mm=0))
     assert "mediastinum" not in no_prior.stages and "closed" in no_prior.stages
@@ -80,6 +81,18 @@ def test_close_notches_fills_narrow_notches_only():
     assert (closed[labels == lf.LEFT] == lf.LEFT).all() and (closed[labels == lf.RIGHT] == lf.RIGHT).all()
     assert not (closed[:, 90:110] > 0).any()  # the lungs are not bridged
     assert closed[10, 10] == lf.RIGHT  # convex corners are kept
+
+
+def test_close_notches_leaves_the_pixels_kept_free_open():
+    """What the superior mediastinum prior took off is not filled back by the closing."""
+    labels = np.zeros((120, 100), np.uint8)
+    labels[10:110, 10:90] = lf.RIGHT
+    labels[50:70, 60:90] = 0  # a notch 20 px wide: closed by a 15 px disk ...
+    keep_free = np.zeros(labels.shape, bool)
+    keep_free[50:70, 75:90] = True  # ... but its medial part was taken off by the prior
+    closed = lf.close_notches(labels, 15.0, keep_free)
+    assert not (closed[keep_free] > 0).any() and (closed[50:70, 60:72] == lf.RIGHT).all()
+    assert np.array_equal(lf.close_notches(labels, 15.0, None), lf.close_notches(labels, 15.0))
 
 
 def test_traced_contours_rasterize_back_to_the_same_region():
@@ -120,10 +133,56 @@ def test_convex_apices_fill_the_dent_of_a_rib_in_the_apex_only():
 
 @pytest.mark.parametrize("name, value", [("notch_closing_mm", -1.0), ("right_mediastinum_mm", -5.0),
                                          ("left_mediastinum_mm", float("nan")), ("mediastinum_extent", 1.5),
-                                         ("mediastinum_evidence", -0.1), ("apex_convex_mm", -2.0)])
+                                         ("mediastinum_evidence", -0.1), ("apex_convex_mm", -2.0),
+                                         ("costophrenic_recess_mm", -1.0)])
 def test_bad_lengths_and_shares_are_refused(name, value):
     with pytest.raises(XrayReconError, match=name):
         lf.LungFieldParameters(**{name: value})
+
+
+def recess_phantom(spacing_mm=1.0, recess=True):
+    """A 200 x 200 mm image: two dark lung fields (labelled) in bright surroundings and, if ``recess``, below each
+    field's lateral lower corner a dark wedge 5 mm wide and 25 mm long, narrowing to 3 mm (a costophrenic recess the
+    labels do not hold). Returns the image, the labels and the wedge (bool)."""
+    scale = 1.0 / spacing_mm
+    rows, cols = np.mgrid[0:int(200 * scale), 0:int(200 * scale)] * spacing_mm
+    labels = np.zeros(rows.shape, np.uint8)
+    labels[(rows >= 30) & (rows < 140) & (cols >= 20) & (cols < 85)] = lf.RIGHT  # patient's right: image left
+    labels[(rows >= 30) & (rows < 140) & (cols >= 115) & (cols < 180)] = lf.LEFT
+    width = 5 - 2 * (rows - 140) / 25
+    beside_walls = ((cols >= 20) & (cols < 20 + width)) | ((cols < 180) & (cols >= 180 - width))
+    wedge = (rows >= 140) & (rows < 165) & beside_walls
+    image = np.full(rows.shape, 0.6, np.float32)
+    image[(labels > 0) | (wedge & recess)] = 0.25
+    return image, labels, wedge
+
+
+@pytest.mark.parametrize("spacing", [0.7, 1.0, 1.4])
+def test_costophrenic_recesses_are_followed_down_their_valley(spacing):
+    from scipy import ndimage
+
+    from XrayRibLungReconLib.lung_field_priors import costophrenic_recesses
+
+    image, labels, wedge = recess_phantom(spacing)
+    out = costophrenic_recesses(image, labels, spacing, 40.0)
+    assert (out[labels > 0] == labels[labels > 0]).all()
+    image_left = (np.arange(labels.shape[1]) < labels.shape[1] / 2)[None, :]
+    assert (out[wedge & image_left] == lf.RIGHT).mean() > 0.8  # each recess is added to its own lung
+    assert (out[wedge & ~image_left] == lf.LEFT).mean() > 0.8
+    near = ndimage.binary_dilation(wedge, iterations=max(1, int(round(2 / spacing))))
+    assert not (out[(labels == 0) & ~near] > 0).any()  # and nothing else
+    assert np.array_equal(costophrenic_recesses(image, labels, spacing, 0.0), labels)  # 0 mm: off
+    short = costophrenic_recesses(image, labels, spacing, 10.0)  # followed for at most 10 mm
+    assert not (short[int(round(152 / spacing)):] > 0).any()
+
+
+def test_no_recess_without_a_dark_valley():
+    from XrayRibLungReconLib.lung_field_priors import costophrenic_recesses
+
+    image, labels, _ = recess_phantom(1.0, recess=False)
+    assert np.array_equal(costophrenic_recesses(image, labels, 1.0, 40.0), labels)
+    noisy = image + np.random.default_rng(0).normal(0, 0.02, image.shape).astype(np.float32)
+    assert (costophrenic_recesses(noisy, labels, 1.0, 40.0) != labels).sum() <= 10  # noise is no valley
 
 
 def mediastinum_phantom(tilt=0.0, cava_from_mm=12):

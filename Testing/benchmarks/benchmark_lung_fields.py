@@ -8,8 +8,9 @@ lung fields and scores every stage against ``lung_mask_pa`` (the lung field a
 radiologist draws): pixel accuracy and Dice, with the source paper's accuracies
 beside ours, the time per image, the final scores per contrast curve, spacing and
 rotation, the final error by boundary part (apex, lateral wall, medial upper, heart border,
-diaphragm: FP / FN shares and signed distance in mm), and whether refinement ever lowered a
-score. Last, the **real-style exports**:
+diaphragm: FP / FN shares and signed distance in mm), how much of the error lies in the truth's label notches
+and below the visible left dome (``print_truth_artefacts``), and whether refinement ever lowered a score.
+Last, the **real-style exports**:
 the 0.7 mm simulations (each rotation, display gamma 1.3) saved as 8-bit JPEGs without
 spacing, 256/512/1024 px high, plain (quality 90), with a 4 % dark border (quality 75) or
 a burned-in white text label (quality 60), loaded as a user's file would be and scored
@@ -115,6 +116,32 @@ def part_errors(labels: np.ndarray, sides: dict, spacing_mm: float) -> dict:
     return out
 
 
+TRUTH_NOTCH_MM = 10.0  # the truth's upper notches: concavities a disk of this radius does not enter
+
+
+def truth_notch_error(labels: np.ndarray, sides: dict, spacing_mm: float) -> float:
+    """Share of the image that ours holds inside the truth's notches in the upper half of each lung field (the
+    truth closed with a ``TRUTH_NOTCH_MM`` disk, minus the truth). On the reference CT these are mostly the vena
+    cava's and the great vessels' labels wobbling between slices (the image shows no notch); some are real
+    concavities. An upper bound of the error the truth's label notches cause."""
+    from scipy import ndimage
+
+    from XrayRibLungReconLib.lung_fields import LEFT, RIGHT
+
+    share = 0.0
+    for side, value in (("left", LEFT), ("right", RIGHT)):
+        truth = sides[side]
+        radius = TRUTH_NOTCH_MM / spacing_mm
+        pad = int(radius) + 3
+        padded = np.pad(truth, pad)
+        closed = ndimage.distance_transform_edt(ndimage.distance_transform_edt(~padded) <= radius) > radius
+        notches = closed[pad:-pad, pad:-pad] & ~truth
+        span = np.flatnonzero(truth.any(axis=1))
+        upper = (np.arange(truth.shape[0]) < 0.5 * (span[0] + span[-1]))[:, None]
+        share += float((notches & upper & (labels == value)).mean())
+    return share
+
+
 def print_part_errors(errors: list[dict]) -> None:
     """The mean of ``part_errors`` over the sweep."""
     print("\nfinal stage error by boundary part (mean over the sweep; the patient's left lung is on the "
@@ -124,6 +151,17 @@ def print_part_errors(errors: list[dict]) -> None:
         values = np.array([e[key] for e in errors])
         print(f"  {key[0]:<6} {key[1]:<13} {100 * values[:, 0].mean():6.2f}  {100 * values[:, 1].mean():6.2f}"
               f"   {np.nanmean(values[:, 2]):8.2f}  {np.nanmean(values[:, 3]):6.2f}")
+
+
+def print_truth_artefacts(rows: np.ndarray) -> None:
+    """Per rotation: the final error, the part of it inside the truth's upper notches (``truth_notch_error``) and the
+    left diaphragm's FN share (the truth's left dome lies about 10 mm below the visible one: unlabelled soft tissue
+    between the dome and the spleen and stomach is not an occluder in the simulator)."""
+    print("\nerror share of the image (mean): all / ours inside the truth's upper notches / left diaphragm FN")
+    for rotation in sorted(set(rows[:, 0])):
+        part = rows[rows[:, 0] == rotation]
+        print(f"  rot {rotation:+3.0f}: {100 * part[:, 1].mean():.2f} % / {100 * part[:, 2].mean():.2f} % / "
+              f"{100 * part[:, 3].mean():.2f} %")
 
 
 def simulated_cases(ct, settings_list, exact: bool):
@@ -223,7 +261,7 @@ def main() -> None:
     results, seconds, lowered, exports = {}, [], [], {}
     by = {"gamma": {}, "spacing mm": {}, "rotation deg": {}, "noise": {}}
     print(f"{'spacing':>7} {'rot':>4} {'noise':>5} {'gamma':>5} {'px':>9} {'cpu s':>6}  accuracy / Dice per stage")
-    errors = []
+    errors, notch_errors = [], []
     for (spacing, rotation, noise, gamma), pa, sides, linear in simulated_cases(ct, settings_list, args.exact):
         truth = sides["both"]
         setting = f"{spacing:7.2f} {rotation:4.0f} {noise:5.2f} {gamma:5.1f}"
@@ -248,6 +286,8 @@ def main() -> None:
             row.append(f"{stage} {pairs[stage][0]:.4f}/{pairs[stage][1]:.4f}")
         final = pairs[list(pairs)[-1]]
         errors.append(part_errors(result.labels, sides, spacing))
+        notch_errors.append((rotation, 1.0 - final[0], truth_notch_error(result.labels, sides, spacing),
+                             errors[-1][("left", "diaphragm")][1]))
         for name, value in zip(by, (gamma, spacing, rotation, noise)):
             by[name].setdefault(value, []).append(final)
         if final[0] < pairs["discretized"][0] or final[1] < pairs["discretized"][1]:
@@ -263,6 +303,7 @@ def main() -> None:
         summary(title, groups)
     if errors:
         print_part_errors(errors)
+        print_truth_artefacts(np.array(notch_errors))
     print(f"\nrefinement (final vs discretized) lowered accuracy or Dice in {len(lowered)} of {len(seconds)} cases"
           + (": " + "; ".join(lowered) if lowered else ""))
     large = np.array([(wall, cpu) for shape, wall, cpu in seconds if max(shape) >= 1000])

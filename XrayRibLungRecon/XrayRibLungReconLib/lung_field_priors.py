@@ -12,6 +12,12 @@ off, as one run from the medial border: the superior vena cava is a soft-tissue 
 the image is only slightly brighter than lung, so the profiles' first rise often lies past it, next
 to the spine.
 
+The costophrenic recess prior: the lateral costophrenic sulcus is a narrow, deep wedge of lung between the
+chest wall and the diaphragm. The profiles, placed on normals of a smooth outline, cut it off where it narrows,
+and the lung field ends a few centimetres above its tip. ``costophrenic_recesses`` follows the dark valley down
+from each lung field's lowest lateral point, row by row, as long as it is darker than both its flanks, and adds the
+valley's pixels (on the reference CT's simulations the truth's recess reached 10-30 mm below the refined outline).
+
 Lengths are in mm; image rows run toward the feet, columns toward the patient's left (the patient's
 right lung is on the image's left). Labels follow ``lung_fields``: LEFT (1), RIGHT (2).
 """
@@ -166,4 +172,77 @@ def superior_mediastinum_prior(image: np.ndarray, labels: np.ndarray, spacing_mm
             lung = float(np.percentile(smooth[row, cols], ROW_LUNG_PERCENTILE))
             level = lung + evidence * max(spine_level - lung, 0.0)
             out[row, cols[medial_shoulder(smooth[row, cols], near[row, cols], level, value == RIGHT)]] = 0
+    return out
+
+
+RECESS_SIGMA_MM = 1.0  # smoothing of the image the recess is followed on (noise, not the valley's width)
+RECESS_STEP_MM = 2.0  # from one row to the next, the valley's centre moves at most this far sideways
+RECESS_FLANK_MM = 5.0  # the valley's flanks (chest wall, diaphragm) are compared this far either side of its centre
+RECESS_DEPTH_SHARE = 0.1  # the valley is darker than both flanks by this share of the lung-to-surroundings contrast
+LATERAL_TIP_SHARE = 0.2  # the recess starts in the lateral 20 % of a lung field's width
+
+
+def lateral_base_point(region: np.ndarray, value: int) -> tuple[int, int]:
+    """(row, col) of the lowest pixel of ``region`` in its lateral ``LATERAL_TIP_SHARE`` of columns (of several, the
+    lateral-most): the tip of the lateral costophrenic angle (lateral: image left for the patient's right lung)."""
+    rows, cols = np.nonzero(region)
+    low, high = cols.min(), cols.max()
+    width = high - low + 1
+    lateral = cols <= low + LATERAL_TIP_SHARE * width if value == RIGHT else cols >= high - LATERAL_TIP_SHARE * width
+    row = rows[lateral].max()
+    at_row = cols[lateral & (rows == row)]
+    return int(row), int(at_row.min() if value == RIGHT else at_row.max())
+
+
+def lung_contrast(image: np.ndarray, lungs: np.ndarray, ring_px: int) -> float:
+    """Median intensity of a ``ring_px`` ring around ``lungs`` minus the lungs' median intensity."""
+    ring = ndimage.binary_dilation(lungs, iterations=max(2, ring_px)) & ~lungs
+    return float(np.median(image[ring]) - np.median(image[lungs]))
+
+
+def valley_run(row: np.ndarray, centre: int, depth: float, flank_px: int) -> tuple[int, int]:
+    """First and last column of the pixels around ``centre`` darker than half-way up the valley's ``depth``."""
+    half = row[centre] + 0.5 * depth
+    start = stop = centre
+    while start > centre - flank_px and row[start - 1] < half:
+        start -= 1
+    while stop < centre + flank_px and row[stop + 1] < half:
+        stop += 1
+    return start, stop
+
+
+def costophrenic_recesses(image: np.ndarray, labels: np.ndarray, spacing_mm: float, max_length_mm: float) -> np.ndarray:
+    """Lung fields with each lateral costophrenic recess followed down (see the module docstring).
+
+    From ``lateral_base_point`` the valley is followed one row at a time for at most ``max_length_mm``: its centre
+    is the darkest pixel (``image`` smoothed ``RECESS_SIGMA_MM``) within ``RECESS_STEP_MM`` of the last centre, and
+    the recess ends where that pixel is no longer darker than both pixels ``RECESS_FLANK_MM`` beside it by
+    ``RECESS_DEPTH_SHARE`` of the lung fields' contrast with their surroundings. The pixels darker than half-way up
+    each row's valley are added; only background pixels are taken. ``max_length_mm`` <= 0 changes nothing.
+    """
+    out = labels.copy()
+    lungs = labels > 0
+    if max_length_mm <= 0 or not lungs.any():
+        return out
+    smooth = ndimage.gaussian_filter(image.astype(np.float32), RECESS_SIGMA_MM / spacing_mm)
+    step_px = max(1, int(round(RECESS_STEP_MM / spacing_mm)))
+    flank_px = max(2, int(round(RECESS_FLANK_MM / spacing_mm)))
+    min_depth = RECESS_DEPTH_SHARE * lung_contrast(image, lungs, int(round(RECESS_FLANK_MM / spacing_mm)))
+    height, width = image.shape
+    for value in (LEFT, RIGHT):
+        region = labels == value
+        if not region.any():
+            continue
+        tip_row, centre = lateral_base_point(region, value)
+        for row in range(tip_row + 1, min(height, tip_row + 1 + int(max_length_mm / spacing_mm))):
+            start, stop = max(centre - step_px, flank_px), min(centre + step_px + 1, width - flank_px - 1)
+            if stop <= start:
+                break
+            centre = start + int(np.argmin(smooth[row, start:stop]))
+            depth = min(smooth[row, centre - flank_px], smooth[row, centre + flank_px]) - smooth[row, centre]
+            if depth < min_depth:
+                break
+            first, last = valley_run(smooth[row], centre, depth, flank_px)
+            segment = out[row, first:last + 1]
+            segment[segment == 0] = value
     return out

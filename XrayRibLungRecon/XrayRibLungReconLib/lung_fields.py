@@ -7,8 +7,10 @@ tracing from the top-most pixel with a vertex every ``rbar / 2``; normal-profile
 refinement of the lower inner boundary. **Beyond** the paper, every boundary point
 (not only the lower inner ones) is placed by its own intensity profile with a rule for
 the part of the lung it faces (``place_boundary``), notches narrower than 30 mm are then
-closed (``close_notches``: hilar vessels and sharp cardiophrenic angles) and the apices made convex
-(``lung_field_priors.convex_apices``: the first rib and clavicle dent them), and images
+closed (``close_notches``: hilar vessels and sharp cardiophrenic angles; never where the superior mediastinum
+prior took pixels off) and the apices made convex
+(``lung_field_priors.convex_apices``: the first rib and clavicle dent them), the lateral costophrenic recesses
+followed down their dark valleys (``lung_field_priors.costophrenic_recesses``, before the closing), and images
 finer than 1 mm are segmented on a 1 mm grid. Before the closing, the upper lung fields are
 kept a minimum distance from the spine's centre line where the image is brighter than the lung of the same row
 (``lung_field_priors.superior_mediastinum_prior``: the superior vena cava's shoulder). A marker
@@ -76,10 +78,14 @@ class LungFieldParameters:
     mediastinum_extent: float = 0.4  # the top share of the lung-field height it applies to (above the hila)
     mediastinum_evidence: float = 0.05  # only pixels brighter than their row's lung by this share of the
     # row's spine-lung contrast, as one run from the medial border
+    # beyond: each lateral costophrenic recess is followed down its dark valley for at most this length (0 = off;
+    # lung_field_priors.costophrenic_recesses): the sulcus is a narrow wedge the profiles cut off
+    costophrenic_recess_mm: float = 40.0
 
     def __post_init__(self):
         lengths = {"notch_closing_mm": self.notch_closing_mm, "right_mediastinum_mm": self.right_mediastinum_mm,
-                   "left_mediastinum_mm": self.left_mediastinum_mm, "apex_convex_mm": self.apex_convex_mm}
+                   "left_mediastinum_mm": self.left_mediastinum_mm, "apex_convex_mm": self.apex_convex_mm,
+                   "costophrenic_recess_mm": self.costophrenic_recess_mm}
         for name, value in lengths.items():
             if not np.isfinite(value) or value < 0:
                 raise InputImageError(f"{name} must be a length >= 0 mm, got {value}")
@@ -491,7 +497,7 @@ def refine_by_profiles(image: np.ndarray, region: np.ndarray, side: str, spacing
 
 # --- beyond: notches closed -------------------------------------------------------------------
 
-def close_notches(labels: np.ndarray, radius_px: float) -> np.ndarray:
+def close_notches(labels: np.ndarray, radius_px: float, keep_free: np.ndarray | None = None) -> np.ndarray:
     """Each lung closed with a disk of ``radius_px``: notches narrower than its diameter are filled.
 
     A radiologist's lung field is one smooth outline: hilar vessels, a rib or a vessel
@@ -499,7 +505,8 @@ def close_notches(labels: np.ndarray, radius_px: float) -> np.ndarray:
     cardiophrenic angles get cut. Closing fills such notches but keeps convex tips (the
     costophrenic angles) and shapes wider than the disk (the heart, the diaphragm dome).
     Computed with distance transforms, so the cost does not grow with the radius. A lung
-    never takes the other lung's pixels.
+    never takes the other lung's pixels, nor a ``keep_free`` pixel (bool mask; the superior mediastinum the prior
+    took off is a notch of the image evidence, not of the outline).
     """
     out = labels.copy()
     pad = int(np.ceil(radius_px)) + 2
@@ -508,7 +515,8 @@ def close_notches(labels: np.ndarray, radius_px: float) -> np.ndarray:
         dilated = ndimage.distance_transform_edt(~region) <= radius_px
         closed = ndimage.distance_transform_edt(dilated) > radius_px
         closed = ndimage.binary_fill_holes(closed | region)[pad:-pad, pad:-pad]
-        out[closed & (labels == 0)] = value
+        added = closed & (labels == 0)
+        out[added if keep_free is None else added & ~keep_free] = value
     return out
 
 
@@ -615,22 +623,26 @@ def segment_lung_fields(radiograph: Radiograph, params: LungFieldParameters | No
                                           sigma_px, min_rise) for side, v in contours.items()}
         final = _polygons(contours, image.shape)
         stages["refined"] = final > 0
+    taken_off = None  # the pixels the superior mediastinum prior takes off: closing does not bring them back
     if params.right_mediastinum_mm > 0 or params.left_mediastinum_mm > 0:
         from .lung_field_priors import superior_mediastinum_prior
 
         report(0.9, "keeping the superior mediastinum free")
+        before_prior = final
         final = superior_mediastinum_prior(unsmoothed, final, spacing, params.right_mediastinum_mm,
                                            params.left_mediastinum_mm, params.mediastinum_extent,
                                            params.mediastinum_evidence)
+        taken_off = (before_prior > 0) & (final == 0)
         contours = {side: trace_contour(final == value, vertex_px) for side, value in (("left", LEFT),
                                                                                        ("right", RIGHT))}
         stages["mediastinum"] = final > 0
-    if params.notch_closing_mm > 0 or params.apex_convex_mm > 0:
-        from .lung_field_priors import convex_apices
+    if params.notch_closing_mm > 0 or params.apex_convex_mm > 0 or params.costophrenic_recess_mm > 0:
+        from .lung_field_priors import convex_apices, costophrenic_recesses
 
-        report(0.95, "closing notches of the lung outlines")
+        report(0.95, "following the costophrenic recesses, closing notches of the lung outlines")
+        final = costophrenic_recesses(unsmoothed, final, spacing, params.costophrenic_recess_mm)
         if params.notch_closing_mm > 0:
-            final = close_notches(final, params.notch_closing_mm / spacing)
+            final = close_notches(final, params.notch_closing_mm / spacing, taken_off)
         final = convex_apices(final, params.apex_convex_mm / spacing)
         contours = {side: trace_contour(final == value, vertex_px) for side, value in (("left", LEFT),
                                                                                        ("right", RIGHT))}
