@@ -12,8 +12,9 @@ diaphragm: FP / FN shares and signed distance in mm), how much of the error lies
 and below the visible left dome (``print_truth_artefacts``), and whether refinement ever lowered a score.
 Last, the **real-style exports**:
 the 0.7 mm simulations (each rotation, display gamma 1.3) saved as 8-bit JPEGs without
-spacing, 256/512/1024 px high, plain (quality 90), with a 4 % dark border (quality 75) or
-a burned-in white text label (quality 60), loaded as a user's file would be and scored
+spacing, 256/512/1024 px high, plain (quality 90), with a 4 % dark border (quality 75), a
+burned-in white text label (quality 60) or a saturated 5 % frame with a marker (quality 75),
+loaded as a user's file would be and scored
 against the truth resized to the export (nearest neighbour). These are not real radiographs.
 
 The projection is the slow part and depends only on spacing and rotation, so by
@@ -187,7 +188,7 @@ def simulated_cases(ct, settings_list, exact: bool):
 
 
 EXPORT_HEIGHTS = (256, 512, 1024)
-EXPORT_VARIANTS = {"plain": 90, "dark border": 75, "text label": 60}  # variant -> JPEG quality
+EXPORT_VARIANTS = {"plain": 90, "dark border": 75, "text label": 60, "bright frame": 75}  # variant -> JPEG quality
 EXPORT_SPACING, EXPORT_GAMMA = 0.7, 1.3
 
 
@@ -208,6 +209,12 @@ def exported(pa: Radiograph, truth: np.ndarray, height: int, variant: str, folde
     if variant == "text label":
         ImageDraw.Draw(image).rectangle([int(0.04 * width), int(0.04 * height), int(0.3 * width),
                                          int(0.1 * height)], fill=255)
+    if variant == "bright frame":  # a collimator's unexposed band (saturated) with a side marker on the air inside
+        array = np.asarray(image).copy()
+        band = max(2, int(0.05 * height))
+        array[:band], array[-band:], array[:, :band], array[:, -band:] = 255, 255, 255, 255
+        array[band + 2 * band // 5:band + 4 * band // 5, band + band // 2:band + 3 * band // 2] = 255
+        image = Image.fromarray(array)
     path = folder / f"pa_{height}_{variant.replace(' ', '_')}.jpg"
     image.save(path, quality=EXPORT_VARIANTS[variant])
     resized_truth = np.asarray(Image.fromarray(truth).resize((width, height), Image.NEAREST))
