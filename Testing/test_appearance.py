@@ -116,3 +116,20 @@ def test_the_pa_picture_given_as_lateral_is_refused(tmp_path, capsys, copy):
     error = capsys.readouterr().err.strip().splitlines()[-1]
     assert code == 2 and "same picture as the PA image" in error and "a single view is not enough" in error
     assert "likely cause" not in error
+
+
+def test_an_off_centre_patient_is_judged_about_its_own_midline(tmp_path):
+    """The PA checks are taken about the patient's midline (the profile's mirror axis), not the image's centre:
+    a patient lying 15 % of the width off-centre drew "looks inverted" when the bands were fixed to the image."""
+    from XrayRibLungReconLib.radiograph import _column_profile, appearance_warnings, body_midline
+
+    radiograph = load_radiograph(SAMPLE / "XrayRibLungRecon-PA.nrrd", PA)
+    shift = int(0.15 * radiograph.shape[1])
+    radiograph.pixels = np.pad(radiograph.pixels, ((0, 0), (0, shift)), mode="edge")[:, shift:].copy()
+    assert abs(body_midline(_column_profile(radiograph.pixels, (0.3, 0.6))) - (0.5 * radiograph.shape[1] - shift)) < 8
+    assert appearance_warnings(radiograph) == []
+    for change, words in (("inverted", "looks inverted"), ("mirrored", "may be mirrored")):
+        changed = load_radiograph(SAMPLE / "XrayRibLungRecon-PA.nrrd", PA)
+        changed.pixels = radiograph.pixels.max() - radiograph.pixels if change == "inverted" else \
+            radiograph.pixels[:, ::-1].copy()
+        assert any(words in w for w in appearance_warnings(changed))

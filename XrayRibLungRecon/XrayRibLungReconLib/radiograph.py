@@ -523,24 +523,61 @@ def _band_mean(image: np.ndarray, rows: tuple[float, float], cols: tuple[float, 
     return float(np.median(image[r0:r1, c0:c1]))
 
 
+def _column_profile(image: np.ndarray, rows: tuple[float, float]) -> np.ndarray:
+    """Median of each column over the row band ``rows`` (fractions of the height), smoothed over 3 % of the width."""
+    from scipy import ndimage
+
+    r0, r1 = (int(round(f * image.shape[0])) for f in rows)
+    return ndimage.uniform_filter1d(np.median(image[r0:r1], axis=0), max(1, int(0.03 * image.shape[1])))
+
+
+def body_midline(profile: np.ndarray) -> int:
+    """The column about which a PA chest's column profile is most mirror-symmetric over 30 % of the width either
+    side (searched over the middle 40 %): the patient's midline whatever the image's polarity and however
+    off-centre the patient lies."""
+    width = len(profile)
+    half = int(0.3 * width)  # both lungs: a lung's own dark valley is symmetric over a narrower window only
+    best, best_score = width // 2, -np.inf
+    for centre in range(half, width - half + 1):
+        left, right = profile[centre - half:centre][::-1], profile[centre:centre + half]
+        if left.std() == 0 or right.std() == 0:
+            continue
+        score = float(np.corrcoef(left, right)[0, 1])
+        if score > best_score:
+            best, best_score = centre, score
+    return best
+
+
+def _span_mean(profile: np.ndarray, centre: int, span: tuple[float, float]) -> float:
+    """Mean of ``profile`` over ``centre + span`` (fractions of the width; clipped to the image)."""
+    width = len(profile)
+    a, b = sorted(int(round(centre + f * width)) for f in span)
+    a, b = max(0, a), min(width, max(b, a + 1))
+    return float(profile[a:b].mean())
+
+
 def appearance_warnings(radiograph: Radiograph) -> list[str]:
     """Warnings when a radiograph looks inverted or mirrored (a cheap check on broad bands).
 
-    PA: the mediastinum and spine (central band) are brighter than the lung bands
-    beside them, and the heart makes the band right of the centre (the patient's
-    left, rows 40-55 %) brighter than the same band left of it. Lateral: the spine side (posterior, the
-    image's right) is brighter than the sternum side.
+    PA, about the patient's midline (``body_midline``, so an off-centre patient is measured right): the
+    mediastinum and spine (5 % of the width either side) are brighter than the lung bands 15-30 % beside
+    them, and the heart makes the band 5-20 % right of the midline (the patient's left, rows 40-55 %)
+    brighter than the same band left of it. Lateral: the spine side (posterior, the image's right) is
+    brighter than the sternum side.
     """
     image = radiograph.pixels
     name = os.path.basename(radiograph.source) or radiograph.view
     found = []
     if radiograph.view == PA:
-        centre = _band_mean(image, (0.3, 0.6), (0.45, 0.55))
-        lungs = 0.5 * (_band_mean(image, (0.3, 0.6), (0.2, 0.35)) + _band_mean(image, (0.3, 0.6), (0.65, 0.8)))
+        profile = _column_profile(image, (0.3, 0.6))
+        midline = body_midline(profile)
+        centre = _span_mean(profile, midline, (-0.05, 0.05))
+        lungs = 0.5 * (_span_mean(profile, midline, (-0.3, -0.15)) + _span_mean(profile, midline, (0.15, 0.3)))
+        heart_rows = _column_profile(image, (0.4, 0.55))
         if centre < lungs:
             found.append(f"PA image {name} looks inverted (the lungs are brighter than the mediastinum); "
                          "use --invert if it stores the lungs bright")
-        elif _band_mean(image, (0.4, 0.55), (0.55, 0.7)) < 0.95 * _band_mean(image, (0.4, 0.55), (0.3, 0.45)):
+        elif _span_mean(heart_rows, midline, (0.05, 0.2)) < 0.95 * _span_mean(heart_rows, midline, (-0.2, -0.05)):
             found.append(f"PA image {name} may be mirrored (the heart shadow is on the image's left): "
                          "check the orientation (or dextrocardia)")
     else:
