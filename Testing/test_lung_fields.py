@@ -410,3 +410,19 @@ def test_sample_pa_as_a_real_export(tmp_path, variant):
     result = lf.segment_lung_fields(load_radiograph(tmp_path / "pa.jpg", PA))
     assert scores.pixel_accuracy(result.mask, truth) > 0.96
     assert scores.dice(result.mask, truth) > 0.89
+
+
+@pytest.mark.parametrize("cut", [50, 90])
+def test_apices_cut_off_by_the_top_edge_are_kept_with_a_warning(cut):
+    """The sample PA with its top ``cut`` rows (35 / 63 mm) removed: the lungs reach the top edge, so step 3 found
+    them joined to the border at every threshold ("cannot be separated from the outside of the body"). The top
+    edge is then not taken as outside the body, and the fields match the truth below the cut."""
+    from XrayRibLungReconLib.radiograph import load_radiograph
+
+    pa = load_radiograph(SAMPLE / "XrayRibLungRecon-PA.nrrd", PA)
+    pa.pixels = pa.pixels[cut:].copy()
+    result = lf.segment_lung_fields(pa)
+    truth = load_mask_png(SAMPLE / "truth" / "lung_mask_pa.png")[cut:]
+    assert scores.dice(result.mask, truth) > 0.93
+    assert any("apices are cut off" in w for w in result.warnings)
+    assert result.mask[0].any()  # the fields run up to the edge

@@ -206,17 +206,25 @@ def seeds_on_middle_rows(image: np.ndarray, threshold: float, params: LungFieldP
     )
 
 
-def _touches_border(dark: np.ndarray, seed) -> bool:
+EDGES = ("top", "bottom", "left", "right")
+
+
+def _edge_labels(labels: np.ndarray, edges=EDGES) -> np.ndarray:
+    """The labels on the given image ``edges``."""
+    lines = {"top": labels[0], "bottom": labels[-1], "left": labels[:, 0], "right": labels[:, -1]}
+    return np.concatenate([lines[edge] for edge in edges])
+
+
+def _touches_border(dark: np.ndarray, seed, edges=EDGES) -> bool:
     labels, _ = ndimage.label(dark)
     value = labels[seed]
     if value == 0:
         return False
-    border = np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]])
-    return bool(np.any(border == value))
+    return bool(np.any(_edge_labels(labels, edges) == value))
 
 
-def lower_threshold(image: np.ndarray, threshold: float, seeds: dict, step: float) -> float:
-    """Step 3: lower the threshold until no dark path joins either lung seed to the border.
+def lower_threshold(image: np.ndarray, threshold: float, seeds: dict, step: float, edges=EDGES) -> float:
+    """Step 3: lower the threshold until no dark path joins either lung seed to the border (its ``edges``).
 
     Lowering only shrinks the dark set, so the first enclosing threshold is found by
     bisection on the grid of ``step``. Raises ``MaskError`` if no threshold above a
@@ -227,7 +235,7 @@ def lower_threshold(image: np.ndarray, threshold: float, seeds: dict, step: floa
 
     def enclosed(t):
         dark = image < t
-        return not any(_touches_border(dark, s) for s in lung_seeds)
+        return not any(_touches_border(dark, s, edges) for s in lung_seeds)
 
     if enclosed(threshold):
         return threshold
@@ -244,10 +252,23 @@ def lower_threshold(image: np.ndarray, threshold: float, seeds: dict, step: floa
     return low
 
 
-def clear_border(dark: np.ndarray) -> np.ndarray:
-    """Step 4: dark regions connected to the image border become bright."""
+def lowered_threshold_and_edges(image: np.ndarray, threshold: float, seeds: dict, step: float):
+    """``(lowered threshold, edges, warning)``: step 3 on the whole border, or, when the lungs reach the image's
+    top (the apices cut off by the field of view: they stay joined to the top at every threshold), on the other
+    three edges with a warning; the top is then not taken as outside the body in step 4."""
+    try:
+        return lower_threshold(image, threshold, seeds, step), EDGES, None
+    except MaskError:
+        sides = ("bottom", "left", "right")
+        lowered = lower_threshold(image, threshold, seeds, step, sides)  # raises the same error if still joined
+        return lowered, sides, ("the lung fields reach the PA image's top edge (the apices are cut off by the "
+                                "field of view): their tops are the image's edge")
+
+
+def clear_border(dark: np.ndarray, edges=EDGES) -> np.ndarray:
+    """Step 4: dark regions connected to the image border (its ``edges``) become bright."""
     labels, _ = ndimage.label(dark)
-    border = np.unique(np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]]))
+    border = np.unique(_edge_labels(labels, edges))
     return dark & ~np.isin(labels, border[border > 0])
 
 
@@ -577,8 +598,8 @@ def segment_lung_fields(radiograph: Radiograph, params: LungFieldParameters | No
     threshold = mean_threshold(image)
     seeds = seeds_on_middle_rows(image, threshold, params, rbar_px)
     report(0.25, "lowering the threshold")
-    lowered = lower_threshold(image, threshold, seeds, params.threshold_step)
-    dark = clear_border(image < lowered)
+    lowered, edges, cut_off = lowered_threshold_and_edges(image, threshold, seeds, params.threshold_step)
+    dark = clear_border(image < lowered, edges)
     report(0.4, "smoothing")
     smoothed = smooth_mask(dark, params.smoothing_mm / spacing)
     initial = two_largest_regions(smoothed, seeds)
@@ -650,7 +671,8 @@ def segment_lung_fields(radiograph: Radiograph, params: LungFieldParameters | No
     check_plausible(image, final, params, rbar_px)
     report(1.0, "lung fields done")
     return LungFieldResult(final, contours, stages, rbar_px, rbar_source,
-                           {"mean": threshold, "lowered": lowered}, seeds, list(radiograph.warnings))
+                           {"mean": threshold, "lowered": lowered}, seeds,
+                           list(radiograph.warnings) + ([cut_off] if cut_off else []))
 
 
 def _spacing_guessed(radiograph: Radiograph) -> bool:
@@ -669,7 +691,7 @@ def _with_spacing_from_height(radiograph: Radiograph, params: LungFieldParameter
     result = segment_lung_fields(scaled, params, progress)
     result.rbar_source = (f"estimated from the image height (no pixel spacing, taken as {estimated:.2f} mm): "
                           f"{result.rbar_px:.1f} px")
-    result.warnings = list(radiograph.warnings)
+    result.warnings = list(radiograph.warnings) + [w for w in result.warnings if w not in scaled.warnings]
     return result
 
 
