@@ -563,3 +563,60 @@ def test_the_anterior_branch_leaving_near_the_lateral_most_point_gets_the_arc_th
                            options)
     expected = measure_rib(truth, name, 1.0).bone_radius_px
     assert abs(measure_rib(_fill(path, shape), name, 1.0).bone_radius_px - expected) <= 0.1 * expected
+
+
+def test_a_path_off_its_numbered_band_is_refitted_through_it(phantom):
+    """``_trust_band``: a path of rib 4 that runs along rib 3's posterior part (a level too high: the joint fit
+    chose it) and only then reaches the seed on rib 4's arc is replaced by the best path through the seed and
+    rib 4's numbered posterior band (``posterior_band_seeds``); a path on its band is kept."""
+    from XrayRibLungReconLib.rib_segmentation import (
+        RibSegmentationOptions,
+        _band_row_offset_px,
+        _solve_rib,
+        _trace,
+        _trust_band,
+        edge_features,
+    )
+
+    image, truth, _ = phantom
+    options = RibSegmentationOptions()
+    features = edge_features(image, SPACING, options)
+    seed = lateral_seeds(truth)["L4"]
+    candidate = _solve_rib(features, SPACING, ("left", 4), seed, MIDLINE, seed[0], options)
+    rib3_medial_row = rib_arc(3, "left")[0][0]
+    finite = np.isfinite(candidate.start_value)
+    wrong = int(np.argmin(np.where(finite, np.abs(candidate.medial_rows() - rib3_medial_row), np.inf)))
+    rows, cols = rib_arc(4, "left")
+    band = (float(rows[np.argmin(np.abs(cols - (MIDLINE + 39)))]), MIDLINE + 39)  # half way out
+    tolerance = options.band_override_mm / SPACING
+
+    def offset(c, j):
+        return _band_row_offset_px(_trace(c.problem, c.nxt, c.nxt_phase, j), band, MIDLINE, 1)
+
+    assert abs(offset(candidate, wrong)) > tolerance  # the premise: this path is on rib 3's band
+    fixed, j = _trust_band(candidate, wrong, features, SPACING, MIDLINE, band, options)
+    assert abs(offset(fixed, j)) <= 2.0 / SPACING
+    right = int(np.argmax(candidate.start_value))
+    assert abs(offset(candidate, right)) <= tolerance
+    assert _trust_band(candidate, right, features, SPACING, MIDLINE, band, options) == (candidate, right)
+
+
+def test_faint_posterior_bands_are_numbered_too():
+    """``posterior_band_seeds`` with ``min_peak_share`` 0.1 (the segmentation's ``band_min_share``) keeps a band
+    15 % as prominent as the clearest one on its column (on the reference CT true posterior bands 0.13-0.18 as
+    prominent, e.g. ribs 7-8, were dropped at 0.2); at 0.2 (the seed proposal's share) it is noise."""
+    from XrayRibLungReconLib.rib_segmentation import LEVEL_MM, posterior_band_seeds
+
+    spacing, shape, midline = 1.0, (260, 200), 100.0
+    lung = lung_pair(half_height=110, half_width=40, offset=50, centre_row=130, shape=shape, midline=midline)
+    apex = int(np.nonzero(lung.any(axis=1))[0].min())
+    rows = np.arange(shape[0])[:, None]
+    detail = np.zeros(shape)
+    brightness = (1.0, 1.0, 0.15, 1.0)  # ribs 3-6 (the band at the apex is rib 3)
+    for k, value in enumerate(brightness):
+        detail = detail + value * np.exp(-0.5 * ((rows - (apex + 5 + k * LEVEL_MM)) / 4.0) ** 2) * np.ones(shape)
+    faint = posterior_band_seeds(detail, spacing, lung, midline, min_peak_share=0.1)
+    strict = posterior_band_seeds(detail, spacing, lung, midline, min_peak_share=0.2)
+    assert {"L3", "L4", "L5", "L6"} <= set(faint) and "L5" not in strict
+    assert abs(faint["L5"][0] - (apex + 5 + 2 * LEVEL_MM)) <= 2
+

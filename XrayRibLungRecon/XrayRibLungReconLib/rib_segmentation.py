@@ -46,7 +46,10 @@ around its lateral arc by its two nearly parallel edges:
    way out are posterior ribs, numbered from the lung apex (``posterior_band_seeds``). A
    seed on the lateral arc, where the arcs of neighbouring ribs overlap, is also made to
    pass through its rib's band, unless that costs the path more than ``band_score_loss``
-   of its score (then the band's number is taken to be wrong).
+   of its score (then the band's number is taken to be wrong). After the joint fit, a rib whose posterior
+   part misses its band by more than ``band_override_mm`` (half a level) is refitted through it (``_trust_band``),
+   top down, unless another rib already lies on that band. Bands down to ``band_min_share`` of the clearest
+   band's prominence count (at 0.2, the seed proposal's share, true bands 0.13-0.18 as prominent were dropped).
 5. **Anterior part** (``anterior_branch``): in PA the anterior part leaves the lateral arc's lower
    end and runs medially, flat to steeply downward (more so for the lower ribs); about the medial
    end it is too flat for the polar path's slope limit, which instead runs on down the chest wall.
@@ -129,6 +132,8 @@ class RibSegmentationOptions:
     posterior_search_levels: float = 2.0  # how far below a posterior seed the lateral arc is sought
     use_posterior_bands: bool = True  # with a lung mask, also pass through the rib's numbered posterior band
     band_score_loss: float = 0.15  # unless that lowers the path's score by more than this share
+    band_min_share: float = 0.1  # a band less prominent than this share of the clearest one on its column is noise
+    band_override_mm: float = 11.5  # a path this far (half a rib level) off its numbered band is refitted through it
     joint_fit: bool = True  # choose the paths of one side's ribs together (ordered, non-overlapping)
     joint_spacing_mm: tuple = (18.0, 45.0)  # vertical distance between consecutive ribs' posterior parts
     joint_upper_spacing_mm: tuple = (-30.0, 2.0, 8.0, 12.0)  # its least value below ribs 1-4 (they crowd)
@@ -534,6 +539,72 @@ def _seed_variants(features, spacing_mm, key, seed, midline, lung_mask, options,
     for candidate, _ in variants:
         candidate.on_arc = False
     return variants
+
+
+def _band_row_offset_px(path: RibPath, band_point, midline: float, sign: int) -> float | None:
+    """Row (px) of the path's posterior part (running outward, up to its lateral-most point) at the band's
+    column less the band's row; ``None`` if the posterior part does not reach that column."""
+    lateral = _lateral_index(path, midline, sign)
+    reach = sign * (path.cols[:lateral + 1] - midline)
+    outward = reach >= np.maximum.accumulate(reach)
+    reach, rows = reach[outward], path.rows[:lateral + 1][outward]
+    wanted = sign * (band_point[1] - midline)
+    if reach.size < 2 or not reach[0] <= wanted <= reach[-1]:
+        return None
+    return float(np.interp(wanted, reach, rows)) - float(band_point[0])
+
+
+def _trust_band(candidate: _RibCandidate, start_j: int, features, spacing_mm, midline, band_point,
+                options, others=()) -> tuple[_RibCandidate, int]:
+    """The joint fit's choice for one rib, unless its posterior part misses the rib's numbered band
+    (``posterior_band_seeds``) by more than ``band_override_mm``: then the best path through both the seed and
+    the band (centres as ``_seed_variants`` tries them), unless another rib's path (``others``: the side's
+    RibPaths) lies on that band: then the band's number is taken to be wrong (a patient whose lung apex is not
+    at rib 3's posterior part, ``APEX_RIB``; the seeds' labels are the user's). The bands are numbered from the
+    lung apex on a column where the posterior ribs are clear of each other; the joint fit compares paths whose
+    medial ends, near the spine, are the least certain part, and one wrong neighbour there pushed a run of ribs
+    a level down (reference CT, right side at +5..+8 deg rotation: ribs 5-7 one band too low)."""
+    sign = candidate.problem.side_sign
+    path = _trace(candidate.problem, candidate.nxt, candidate.nxt_phase, start_j)
+    offset = _band_row_offset_px(path, band_point, midline, sign)
+    if offset is None or abs(offset) * spacing_mm <= options.band_override_mm:
+        return candidate, start_j
+    for other in others:
+        taken = _band_row_offset_px(other, band_point, midline, sign)
+        if taken is not None and abs(taken) * spacing_mm <= options.band_override_mm:
+            return candidate, start_j
+    best, best_j, best_value = candidate, start_j, -np.inf
+    for banded in _banded_variants(candidate, features, spacing_mm, midline, band_point, options):
+        j = int(np.argmax(banded.start_value))
+        if np.isfinite(banded.start_value[j]) and banded.start_value[j] > best_value:
+            trial = _band_row_offset_px(_trace(banded.problem, banded.nxt, banded.nxt_phase, j), band_point,
+                                        midline, sign)
+            if trial is not None and abs(trial) * spacing_mm <= options.band_override_mm:
+                best, best_j, best_value = banded, j, float(banded.start_value[j])
+    return best, best_j
+
+
+def _banded_variants(candidate: _RibCandidate, features, spacing_mm, midline, band_point, options) -> list:
+    """The polar problems of ``candidate``'s seed made to pass through the rib's numbered band too, about the
+    centres ``_seed_variants`` tries (a seed on the lateral arc: its own row; on the posterior part: down to
+    ``posterior_search_levels`` below it); none for an arc seed whose band is not above it."""
+    if candidate.on_arc and band_point[0] >= candidate.seed[0]:
+        return []
+    if candidate.on_arc:
+        centres, reach = [candidate.seed[0]], None
+    else:
+        level = LEVEL_MM / spacing_mm
+        centres = [candidate.seed[0] + 0.5 * k * level for k in range(int(2 * options.posterior_search_levels) + 1)]
+        # the same polar domain as the free variant (``_solve_rib``: radius 1.3 x reach + 20 mm)
+        reach = abs(candidate.problem.centre[1] - midline) + (float(np.max(candidate.problem.radii))
+                                                              - 20.0 / spacing_mm) / 1.3
+    out = []
+    for row in centres:
+        banded = _solve_rib(features, spacing_mm, candidate.key, candidate.seed, midline, row, options,
+                            lateral_reach_px=reach, band_point=band_point)
+        banded.on_arc = candidate.on_arc
+        out.append(banded)
+    return out
 
 
 def _chain_medial_ends(candidates: list[_RibCandidate], spacing_mm: float, options) -> list[int]:
@@ -1045,6 +1116,14 @@ def track_side(features, spacing_mm, seeds: dict, midline: float, options, lung_
                     for key in keys]
         picked = _joint_medial_ends(variants, spacing_mm, options)
         candidates, chosen = [c for c, _ in picked], [j for _, j in picked]
+        if options.band_override_mm > 0:  # top down: a rib moved onto its band frees the band of the rib below
+            traced = [_trace(c.problem, c.nxt, c.nxt_phase, j) for c, j in zip(candidates, chosen)]
+            for i, key in enumerate(keys):
+                if key in bands:
+                    others = traced[:i] + traced[i + 1:]
+                    candidates[i], chosen[i] = _trust_band(candidates[i], chosen[i], features, spacing_mm, midline,
+                                                           bands[key], options, others)
+                    traced[i] = _trace(candidates[i].problem, candidates[i].nxt, candidates[i].nxt_phase, chosen[i])
     else:
         candidates = [_seed_candidate(features, spacing_mm, key, seeds[key], midline, lung_mask, options,
                                       bands.get(key)) for key in keys]
@@ -1190,7 +1269,7 @@ def segment_rib_paths(pa, spacing_mm, seeds, lung_mask=None, options=None, progr
     bands = {}
     if options.use_posterior_bands and lung is not None and lung.any():
         bands = {parse_seed_label(label): point for label, point in
-                 posterior_band_seeds(features["detail"], spacing, lung, midline).items()}
+                 posterior_band_seeds(features["detail"], spacing, lung, midline, options.band_min_share).items()}
     paths = {}
     for index, side in enumerate(("left", "right")):
         side_seeds = {key: point for key, point in checked.items() if key[0] == side}
@@ -1224,8 +1303,10 @@ def _lung_mask_of(pa: np.ndarray, spacing_mm: float) -> np.ndarray:
     return segment_lung_fields(Radiograph(np.asarray(pa, np.float32), (spacing_mm, spacing_mm), PA)).mask
 
 
-def posterior_band_seeds(detail: np.ndarray, spacing_mm: float, lung: np.ndarray, midline: float) -> dict:
-    """Numbered points on the posterior ribs' bands: ``{'L4': (row, col), ...}`` (see ``propose_rib_seeds``)."""
+def posterior_band_seeds(detail: np.ndarray, spacing_mm: float, lung: np.ndarray, midline: float,
+                         min_peak_share: float = MIN_PEAK_SHARE) -> dict:
+    """Numbered points on the posterior ribs' bands: ``{'L4': (row, col), ...}`` (see ``propose_rib_seeds``);
+    a band less prominent than ``min_peak_share`` of the clearest one on its column is taken for noise."""
     from scipy import signal
 
     detail = ndimage.gaussian_filter(detail, 2.5 / spacing_mm)
@@ -1247,7 +1328,7 @@ def posterior_band_seeds(detail: np.ndarray, spacing_mm: float, lung: np.ndarray
         peaks, properties = signal.find_peaks(profile, distance=max(1, int(0.5 * level)), prominence=1e-6)
         if not peaks.size:
             continue
-        strong = properties["prominences"] >= MIN_PEAK_SHARE * properties["prominences"].max()  # not noise
+        strong = properties["prominences"] >= min_peak_share * properties["prominences"].max()  # not noise
         best = {}
         for peak, prominence in zip(peaks[strong], properties["prominences"][strong]):
             row = rows.min() + int(peak)
