@@ -5,6 +5,7 @@ import pytest
 
 from XrayRibLungReconLib.errors import GeometryError, InputImageError, MaskError
 from XrayRibLungReconLib.rib_segmentation import (
+    RibSegmentationOptions,
     check_seeds,
     estimate_midline,
     parse_seed_label,
@@ -15,6 +16,9 @@ from XrayRibLungReconLib.scores import dice
 
 SPACING = 2.0
 SHAPE = (150, 170)  # 300 x 340 mm
+# The phantoms' lung fields do not have a chest's proportions: tests of the tracking itself work on them as drawn
+# (not mapped to the reference chest; test_a_small_chest_is_segmented_as_the_reference_one covers the mapping)
+AS_DRAWN = RibSegmentationOptions(normalise_chest=False)
 MIDLINE = 85.0
 LEVEL = 12.5  # px between consecutive ribs (25 mm)
 
@@ -181,7 +185,7 @@ def test_the_path_turns_at_the_lateral_arc_instead_of_running_down_the_chest_wal
     seed = lateral_seeds(truth)["L3"]
     rows, cols = np.mgrid[0:SHAPE[0], 0:SHAPE[1]].astype(float)
     wall = (rows > seed[0]) & (rows < seed[0] + 45) & (np.abs(cols - seed[1]) <= 2.5)
-    mask = segment_ribs(image + 0.25 * wall, SPACING, {"L3": seed}, lung_mask=lung)["rib_left_3"]
+    mask = segment_ribs(image + 0.25 * wall, SPACING, {"L3": seed}, lung_mask=lung, options=AS_DRAWN)["rib_left_3"]
     lowest = np.nonzero(mask[:, int(seed[1]) - 2:int(seed[1]) + 3].any(axis=1))[0].max()
     assert (lowest - seed[0]) * SPACING < 60  # without the arc rule: 75 mm down the wall
     assert dice(mask, truth["rib_left_3"]) > 0.6
@@ -212,7 +216,7 @@ def segmented_anterior_phantom(rib_centre_lines, front_brightness: float):
             i = int(np.argmax(np.abs(c - MIDLINE)))
             seeds[("L" if side == "left" else "R") + str(number)] = (float(r[i]), float(c[i]))
     image = image + np.random.default_rng(0).normal(0, 0.01, SHAPE)
-    return segment_ribs(image.astype(np.float32), SPACING, seeds, lung_mask=lung), anterior
+    return segment_ribs(image.astype(np.float32), SPACING, seeds, lung_mask=lung, options=AS_DRAWN), anterior
 
 
 def test_the_anterior_part_is_followed_medially_from_the_arc():
@@ -446,7 +450,7 @@ def test_rib_radius_from_masks_ending_at_the_spine():
     from XrayRibLungReconLib.ribs import measure_ribs
 
     image, truth, lung, seeds = shifted_spine_pa(5, numbers=(3, 4))
-    masks = segment_ribs(image, SPACING, seeds, lung_mask=lung)
+    masks = segment_ribs(image, SPACING, seeds, lung_mask=lung, options=AS_DRAWN)
     ours, true = measure_ribs(masks, SPACING), measure_ribs(truth, SPACING)
     errors = {n: abs(rib.rib_radius_px / true.ribs[n].rib_radius_px - 1) for n, rib in ours.ribs.items()}
     assert max(errors.values()) <= 0.05, errors
@@ -481,9 +485,9 @@ def test_a_lower_ribs_arc_is_followed_down_to_its_lateral_most_point():
 
     image, truth, lung, seed = long_lower_arc_pa()
     true_row = measure_rib(truth, "rib_left_9", SPACING).outermost_px[0]
-    lower = segment_ribs(image, SPACING, {"L9": seed}, lung_mask=lung)["rib_left_9"]
+    lower = segment_ribs(image, SPACING, {"L9": seed}, lung_mask=lung, options=AS_DRAWN)["rib_left_9"]
     assert abs(measure_rib(lower, "rib_left_9", SPACING).outermost_px[0] - true_row) * SPACING <= 6.0
-    upper_rule = RibSegmentationOptions(lower_arc_from=13)
+    upper_rule = RibSegmentationOptions(lower_arc_from=13, normalise_chest=False)
     upper = segment_ribs(image, SPACING, {"L9": seed}, lung_mask=lung, options=upper_rule)["rib_left_9"]
     assert (true_row - measure_rib(upper, "rib_left_9", SPACING).outermost_px[0]) * SPACING > 10.0
 
@@ -513,7 +517,7 @@ def test_a_floating_rib_ends_at_its_tip_without_a_hook(share):
     from XrayRibLungReconLib.ribs import measure_rib
 
     image, truth, lung, seed = floating_rib_pa(share)
-    mask = segment_ribs(image, SPACING, {"L11": seed}, lung_mask=lung)["rib_left_11"]
+    mask = segment_ribs(image, SPACING, {"L11": seed}, lung_mask=lung, options=AS_DRAWN)["rib_left_11"]
     ours, true = measure_rib(mask, "rib_left_11", SPACING), measure_rib(truth, "rib_left_11", SPACING)
     assert abs(ours.bone_radius_px - true.bone_radius_px) <= 1.5, (ours.bone_radius_px, true.bone_radius_px)
     assert dice(mask, truth) > 0.7
@@ -620,3 +624,42 @@ def test_faint_posterior_bands_are_numbered_too():
     assert {"L3", "L4", "L5", "L6"} <= set(faint) and "L5" not in strict
     assert abs(faint["L5"][0] - (apex + 5 + 2 * LEVEL_MM)) <= 2
 
+
+
+def test_a_small_chest_is_segmented_as_the_reference_one():
+    """The sample PA shrunk to 0.75 of its size at the same spacing (a small patient): its ribs are 0.75 as far
+    apart, below the fit's least spacing, and the automatic seeds' numbers (one per 23 mm level from the apex)
+    ran ahead. Mapped to the reference chest first (``normalise_chest``), Dice 0.67 (as drawn 0.28) and every
+    proposed seed in its own rib (as drawn 1 of 7)."""
+    import csv
+    from pathlib import Path
+
+    from scipy import ndimage
+
+    from XrayRibLungReconLib.radiograph import load_mask_png, load_radiograph
+
+    sample, zoom = Path(__file__).resolve().parents[1] / "Resources" / "SampleData", 0.75
+    pa = load_radiograph(sample / "XrayRibLungRecon-PA.nrrd", "PA")
+    spacing, image = pa.spacing_mm[0], ndimage.zoom(pa.pixels, zoom, order=1)
+
+    def shrunk(path):
+        return ndimage.zoom(load_mask_png(path).astype(np.float32), zoom, order=1) > 0.5
+
+    lung = shrunk(sample / "truth" / "lung_mask_pa.png")
+    truth = {path.stem: shrunk(path) for path in (sample / "truth" / "ribs").glob("rib_*.png")}
+    seeds = {row["label"]: ((float(row["row"]) + 0.5) * zoom - 0.5, (float(row["col"]) + 0.5) * zoom - 0.5)
+             for row in csv.DictReader(open(sample / "truth" / "rib_seeds.csv"))}
+
+    def mean_dice(masks):
+        return np.mean([dice(m & lung, truth[n] & lung) for n, m in masks.items() if (truth[n] & lung).sum() > 200])
+
+    def own_rib(proposed):
+        return sum(bool(truth[f"rib_{'left' if k[0] == 'L' else 'right'}_{int(k[1:])}"][int(round(r)), int(round(c))])
+                   for k, (r, c) in proposed.items())
+
+    mapped = segment_ribs(image, spacing, seeds, lung_mask=lung)
+    assert mean_dice(mapped) > 0.6 and mean_dice(mapped) > mean_dice(segment_ribs(image, spacing, seeds, lung,
+                                                                                  options=AS_DRAWN)) + 0.2
+    proposed = propose_rib_seeds(image, spacing, lung)
+    assert len(proposed) >= 6 and own_rib(proposed) == len(proposed)
+    assert own_rib(propose_rib_seeds(image, spacing, lung, options=AS_DRAWN)) <= 3

@@ -88,11 +88,12 @@ them). Errors name the seed.
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from scipy import ndimage
 
+from .chest_size import ChestScale, chest_scale
 from .errors import GeometryError, InputImageError, MaskError
 from .geometry import check_spacing
 from .radiograph import normalized_pixels
@@ -175,6 +176,10 @@ class RibSegmentationOptions:
     spine_search_mm: float = 25.0  # the axis is sought this far either side of the midline
     medial_cut: bool = True  # no mask closer than medial_cut_mm to the spine's axis (the fill's edges reached past it)
     medial_cut_mm: float = 33.0  # the rib's visible medial end: the transverse process's tip, where the rib meets it
+    normalise_chest: bool = True  # with a lung mask, a chest of another size or proportions than the reference's
+    #   (``chest_size.chest_scale`` of the lung fields) is segmented mapped to the reference's, on which these
+    #   lengths were chosen: the reference CT scaled to 0.8 / 0.65 of its size gave Dice 0.40 / 0.37 (0.68 mapped),
+    #   1.12 tall and 0.92 wide 0.41 (0.62), with the automatic seeds' numbers wrong on 6 of 7 (0 of 8 mapped)
 
 
 @dataclass
@@ -1263,6 +1268,10 @@ def segment_rib_paths(pa, spacing_mm, seeds, lung_mask=None, options=None, progr
     report(0.05, "finding the midline")
     midline = estimate_midline(pa, spacing, lung_mask) if midline_col is None else float(midline_col)
     checked = check_seeds(seeds, pa.shape, midline)
+    scale = (chest_scale(lung_mask, spacing) if options.normalise_chest and lung_mask is not None
+             and np.any(lung_mask) else ChestScale())
+    if scale.size != 1.0 or scale.stretch != 1.0:
+        return _on_reference_chest(pa, spacing, seeds, lung_mask, options, progress, midline, scale)
     report(0.15, "oriented edge filtering")
     features = edge_features(pa, spacing, options)
     lung = None if lung_mask is None else np.asarray(lung_mask, bool)
@@ -1287,6 +1296,21 @@ def segment_rib_paths(pa, spacing_mm, seeds, lung_mask=None, options=None, progr
                  for name, mask in masks.items()}
     report(1.0, "ribs done")
     return masks, paths, midline
+
+
+def _on_reference_chest(pa, spacing, seeds, lung_mask, options, progress, midline, scale: ChestScale):
+    """``segment_rib_paths`` on the image mapped to the reference chest's size and proportions (``scale``), with
+    the masks, the paths' columns and normals, and the midline mapped back to ``pa``'s pixels."""
+    k = scale.stretch
+    masks, paths, mapped_midline = segment_rib_paths(
+        scale.image(pa), scale.spacing_mm(spacing), scale.points(seeds), scale.image(np.asarray(lung_mask, bool)),
+        replace(options, normalise_chest=False), progress, (midline + 0.5) * k - 0.5)
+    for path in paths.values():
+        path.cols = (path.cols + 0.5) / k - 0.5
+        normals = path.normals * np.array([1.0, k])
+        path.normals = normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
+        path.meta["chest_scale"] = (scale.height, scale.width)
+    return {name: scale.mask_back(mask, pa.shape) for name, mask in masks.items()}, paths, midline
 
 
 # --- seed proposal -----------------------------------------------------------------------------
@@ -1346,7 +1370,9 @@ def propose_rib_seeds(pa: np.ndarray, spacing_mm: float, lung_mask: np.ndarray |
     In each lung field, the detail image's bright bands along the column ``SEED_COLUMN_FRACTION``
     of the way from the midline to the lung's side are the posterior ribs; each band is
     numbered by its height below the lung apex, one rib per ``LEVEL_MM``, starting from
-    ``APEX_RIB`` (learned from the one reference CT: check the numbers before segmenting).
+    ``APEX_RIB`` (learned from the one reference CT: check the numbers before segmenting). A chest of another
+    size or proportions is mapped to the reference's first (``RibSegmentationOptions.normalise_chest``), so the
+    levels are counted in its own rib spacing.
     """
     spacing = check_spacing(spacing_mm, "PA pixel spacing")[0]
     options = options or RibSegmentationOptions()
@@ -1358,8 +1384,11 @@ def propose_rib_seeds(pa: np.ndarray, spacing_mm: float, lung_mask: np.ndarray |
         raise MaskError(f"the lung mask is {lung.shape}, the PA image {pa.shape}")
     if not lung.any():
         raise MaskError("the lung mask is empty: no lung field to propose rib seeds in")
-    midline = estimate_midline(pa, spacing, lung)
-    seeds = posterior_band_seeds(edge_features(pa, spacing, options)["detail"], spacing, lung, midline)
+    scale = chest_scale(lung, spacing) if options.normalise_chest else ChestScale()
+    image, spacing_used, lung_used = scale.image(pa), scale.spacing_mm(spacing), scale.image(lung)
+    midline = estimate_midline(image, spacing_used, lung_used)
+    seeds = scale.points_back(posterior_band_seeds(edge_features(image, spacing_used, options)["detail"],
+                                                   spacing_used, lung_used, midline))
     if not seeds:
         raise MaskError("no rib found in the lung fields to propose a seed on")
     return seeds
