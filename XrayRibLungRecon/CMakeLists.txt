@@ -23,6 +23,7 @@ set(MODULE_PYTHON_SCRIPTS
   XrayRibLungReconLib/logic.py
   XrayRibLungReconLib/compat.py
   XrayRibLungReconLib/headless.py
+  XrayRibLungReconLib/chest_size.py
   XrayRibLungReconLib/rib_segmentation.py
   XrayRibLungReconLib/lateral_border_points.py
   XrayRibLungReconLib/lateral_lung_field.py
