@@ -148,3 +148,30 @@ def test_proposed_rear_points_on_tangential_ribs_lie_on_the_outer_border():
     assert len(rear) >= 4
     errors = [abs(col - edge[int(round(row))]) for row, col in rear.values() if 60 <= row <= 180]
     assert errors and np.median(errors) <= 2.0  # the brightest column + half a rib: 2.9 px inside
+
+
+def test_a_small_chest_has_its_rear_points_on_its_own_border():
+    """The sample lateral shrunk to 0.65 of its size (a child): the lengths of the proposal are the reference
+    chest's, and the rear points (at the true points' rows) missed the true ones by 3.7 mm on average (7.8 at
+    most); with ``chest_size`` 0.65 by 0.8 mm (2.4)."""
+    import csv
+    from pathlib import Path
+
+    from scipy import ndimage
+
+    from XrayRibLungReconLib.radiograph import load_radiograph
+
+    sample, zoom = Path(__file__).resolve().parents[1] / "Resources" / "SampleData", 0.65
+    lateral = load_radiograph(sample / "XrayRibLungRecon-Lateral.nrrd", "lateral")
+    image = ndimage.zoom(lateral.pixels, zoom, order=1)
+    true = {row["label"]: ((float(row["row"]) + 0.5) * zoom - 0.5, (float(row["col"]) + 0.5) * zoom - 0.5)
+            for row in csv.DictReader(open(sample / "truth" / "lateral_points.csv"))}
+    rows = {int(label[1:]): point[0] for label, point in true.items() if label[0] == "P"}
+
+    def rear_error_mm(size):
+        points = propose_lateral_points(image, lateral.spacing_mm[0], rows, chest_size=size)
+        return np.mean([abs(points[k][1] - true[k][1]) for k in points if k[0] == "P"]) * lateral.spacing_mm[0]
+
+    assert rear_error_mm(zoom) < 1.5 < rear_error_mm(1.0)
+    with pytest.raises(GeometryError, match="chest_size"):
+        propose_lateral_points(image, lateral.spacing_mm[0], rows, chest_size=0.0)

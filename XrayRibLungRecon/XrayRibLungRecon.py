@@ -544,7 +544,8 @@ class XrayRibLungReconWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
             measurements = None
             if p.ribSegmentation is not None:
                 measurements = self.logic.measureRibs(p.ribSegmentation, p.paVolume, p.ribTable)[1]
-            p.lateralPoints, _points = self.logic.proposeLateralPoints(p.lateralVolume, measurements, p.lateralPoints)
+            p.lateralPoints, _points = self.logic.proposeLateralPoints(p.lateralVolume, measurements, p.lateralPoints,
+                                                                       p.lungSegmentation, p.paVolume)
             self.updateBordersFromPoints()
 
         self._runStage(self.ui.proposePointsButton, _("Failed to propose the lateral border points."), propose)

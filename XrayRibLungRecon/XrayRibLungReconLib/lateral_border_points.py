@@ -209,20 +209,20 @@ def _nan_median_filter(values: np.ndarray, window: int) -> np.ndarray:
 
 
 def propose_lateral_points_or_ladder(lateral: np.ndarray, spacing_mm: float, pa_rib_rows: dict | None = None,
-                                     warn=None) -> dict[str, tuple[float, float]]:
+                                     warn=None, chest_size: float = 1.0) -> dict[str, tuple[float, float]]:
     """``propose_lateral_points`` with the PA rib rows, or with the ladder of levels from the lung apex
     when those rows give fewer than three rear points (``warn`` is told why)."""
     if pa_rib_rows:
         try:
-            return propose_lateral_points(lateral, spacing_mm, pa_rib_rows)
+            return propose_lateral_points(lateral, spacing_mm, pa_rib_rows, chest_size)
         except GeometryError as exc:
             if warn is not None:
                 warn(f"lateral border points from the PA rib rows failed ({exc}); proposed from the lung apex")
-    return propose_lateral_points(lateral, spacing_mm, None)
+    return propose_lateral_points(lateral, spacing_mm, None, chest_size)
 
 
-def propose_lateral_points(lateral: np.ndarray, spacing_mm: float,
-                           pa_rib_rows: dict | None = None) -> dict[str, tuple[float, float]]:
+def propose_lateral_points(lateral: np.ndarray, spacing_mm: float, pa_rib_rows: dict | None = None,
+                           chest_size: float = 1.0) -> dict[str, tuple[float, float]]:
     """Proposed border points of the lateral image: ``{'P3': (row, col), ..., 'A1': ...}`` (px).
 
     ``P<n>``: one rear point per rib (rows from ``pa_rib_rows`` ``{n: row}``, each rib's height as a lateral
@@ -230,8 +230,13 @@ def propose_lateral_points(lateral: np.ndarray, spacing_mm: float,
     vertebral levels from the lung apex); ``A<k>``: front points one level apart over the
     lung's upper part (above the heart and the costal margin). Raises ``InputImageError`` if
     no lung field is found, ``GeometryError`` if fewer than three rear points are found.
+    ``chest_size``: the chest's size relative to the reference's (``chest_size.ChestScale.size`` of the PA lung
+    fields); the lengths here are the reference chest's and are scaled by it (a child at 0.65: the rear border
+    4.6 -> 1.3 mm from the true one).
     """
-    spacing = check_spacing(spacing_mm, "lateral pixel spacing")[0]
+    if not (np.isfinite(chest_size) and chest_size > 0):
+        raise GeometryError(f"chest_size is {chest_size}: the chest's size relative to the reference's must be > 0")
+    spacing = check_spacing(spacing_mm, "lateral pixel spacing")[0] / float(chest_size)
     lung = lateral_lung_field(lateral, spacing)
     front, peak_rear = first_peak_borders(lateral, spacing)
     lung_rows = np.nonzero(lung.any(axis=1))[0]

@@ -231,12 +231,14 @@ def stage_lateral_borders(result: Reconstruction, inputs: ReconstructionInputs, 
         result.lateral_points = points_on_frame(inputs.lateral_points, original_lateral, result.frame, LATERAL)
         result.sources["lateral points"] = GIVEN
     else:
+        from .chest_size import chest_scale
         from .lateral_border_points import propose_lateral_points_or_ladder
 
         rows = {name: float(result.frame.lateral_rows_of_pa_rows(row))
                 for name, row in result.measurements.posterior_rows().items()}
+        size = chest_scale(result.lung_mask, result.frame.spacing_mm).size
         result.lateral_points = propose_lateral_points_or_ladder(result.lateral.pixels, result.frame.spacing_mm, rows,
-                                                                 warn=result.warnings.append)
+                                                                 warn=result.warnings.append, chest_size=size)
         result.sources["lateral points"] = AUTOMATIC
     result.borders = lateral_borders(result.lateral_points, result.frame.lateral_shape)
 
