@@ -1302,7 +1302,7 @@ def _on_reference_chest(pa, spacing, seeds, lung_mask, options, progress, midlin
     """``segment_rib_paths`` on the image mapped to the reference chest's size and proportions (``scale``), with
     the masks, the paths' columns and normals, and the midline mapped back to ``pa``'s pixels."""
     k = scale.stretch
-    masks, paths, mapped_midline = segment_rib_paths(
+    masks, paths, _ = segment_rib_paths(
         scale.image(pa), scale.spacing_mm(spacing), scale.points(seeds), scale.image(np.asarray(lung_mask, bool)),
         replace(options, normalise_chest=False), progress, (midline + 0.5) * k - 0.5)
     for path in paths.values():
