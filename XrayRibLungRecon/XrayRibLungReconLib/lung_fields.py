@@ -10,7 +10,8 @@ the part of the lung it faces (``place_boundary``), notches narrower than 30 mm 
 closed (``close_notches``: hilar vessels and sharp cardiophrenic angles; never where the superior mediastinum
 prior took pixels off) and the apices made convex
 (``lung_field_priors.convex_apices``: the first rib and clavicle dent them), the lateral costophrenic recesses
-followed down their dark valleys (``lung_field_priors.costophrenic_recesses``, before the closing), and images
+followed down their dark valleys when asked (``lung_field_priors.costophrenic_recesses``, before the
+closing; off by default), and images
 finer than 1 mm are segmented on a 1 mm grid. Before the closing, the upper lung fields are
 kept a minimum distance from the spine's centre line where the image is brighter than the lung of the same row
 (``lung_field_priors.superior_mediastinum_prior``: the superior vena cava's shoulder). A marker
@@ -79,8 +80,11 @@ class LungFieldParameters:
     mediastinum_evidence: float = 0.05  # only pixels brighter than their row's lung by this share of the
     # row's spine-lung contrast, as one run from the medial border
     # beyond: each lateral costophrenic recess is followed down its dark valley for at most this length (0 = off;
-    # lung_field_priors.costophrenic_recesses): the sulcus is a narrow wedge the profiles cut off
-    costophrenic_recess_mm: float = 40.0
+    # lung_field_priors.costophrenic_recesses): the sulcus is a narrow wedge the profiles cut off. Off by default:
+    # 40 mm raised the 2D scores by only +0.0002 accuracy / +0.0008 Dice over the 54-setting sweep, but the 3D lungs
+    # take the PA field's rays below the dome as lung, so the sulcus pixels grew the lung behind and in front of the
+    # dome: with nothing clicked, Dice 0.801 -> 0.792 at 1 mm, 0.780 -> 0.683 with display gamma 2 (right lung +9 %)
+    costophrenic_recess_mm: float = 0.0
 
     def __post_init__(self):
         lengths = {"notch_closing_mm": self.notch_closing_mm, "right_mediastinum_mm": self.right_mediastinum_mm,
