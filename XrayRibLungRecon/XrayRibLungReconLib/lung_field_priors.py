@@ -27,7 +27,7 @@ from __future__ import annotations
 import numpy as np
 from scipy import ndimage
 
-from .lung_fields import LEFT, RIGHT
+from .lung_fields import LEFT, RIGHT, lung_contrast
 
 SPINE_VERTICAL_SMOOTHING_MM = 15.0  # vertebrae and discs blur into one bright band
 SPINE_HORIZONTAL_SMOOTHING_MM = 3.0
@@ -192,12 +192,6 @@ def lateral_base_point(region: np.ndarray, value: int) -> tuple[int, int]:
     row = rows[lateral].max()
     at_row = cols[lateral & (rows == row)]
     return int(row), int(at_row.min() if value == RIGHT else at_row.max())
-
-
-def lung_contrast(image: np.ndarray, lungs: np.ndarray, ring_px: int) -> float:
-    """Median intensity of a ``ring_px`` ring around ``lungs`` minus the lungs' median intensity."""
-    ring = ndimage.binary_dilation(lungs, iterations=max(2, ring_px)) & ~lungs
-    return float(np.median(image[ring]) - np.median(image[lungs]))
 
 
 def valley_run(row: np.ndarray, centre: int, depth: float, flank_px: int) -> tuple[int, int]:

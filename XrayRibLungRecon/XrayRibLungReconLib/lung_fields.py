@@ -552,6 +552,12 @@ MIN_LUNG_CONTRAST = 0.08  # lungs are darker than their surroundings by this sha
 MAX_HEIGHT_RATIO = 2.0  # the two lung fields' heights differ by less than this factor
 
 
+def lung_contrast(image: np.ndarray, lungs: np.ndarray, ring_px: int) -> float:
+    """Median intensity of a ``ring_px`` (at least 2) ring around ``lungs`` minus the lungs' median intensity."""
+    ring = ndimage.binary_dilation(lungs, iterations=max(2, ring_px)) & ~lungs
+    return float(np.median(image[ring]) - np.median(image[lungs]))
+
+
 def check_plausible(image: np.ndarray, labels: np.ndarray, params: LungFieldParameters, rbar_px: float) -> None:
     """Raise ``MaskError`` naming the problem when the result cannot be two lung fields."""
     area = float((labels > 0).mean())
@@ -567,9 +573,7 @@ def check_plausible(image: np.ndarray, labels: np.ndarray, params: LungFieldPara
         heights.append(rows[-1] - rows[0] + 1)
     if max(heights) > MAX_HEIGHT_RATIO * min(heights):
         raise MaskError(f"the two lung fields are {heights[0]} and {heights[1]} px high: not a pair of lungs")
-    lungs = labels > 0
-    ring = ndimage.binary_dilation(lungs, iterations=max(2, int(0.5 * rbar_px))) & ~lungs
-    contrast = float(np.median(image[ring]) - np.median(image[lungs]))
+    contrast = lung_contrast(image, labels > 0, int(0.5 * rbar_px))
     if contrast < MIN_LUNG_CONTRAST:
         raise MaskError(f"the lung fields are hardly darker than their surroundings (contrast {contrast:.2f}): "
                         "not a PA chest image, or an inverted one")
