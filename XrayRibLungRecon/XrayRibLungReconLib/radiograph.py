@@ -152,6 +152,11 @@ def _bright_frame(pixels: np.ndarray, saturated: np.ndarray, step: float) -> np.
     return frame
 
 
+def _around(box: tuple, pad: int = 4) -> tuple:
+    """The slices of a ``find_objects`` box grown by ``pad`` px (clipped at 0; slicing clips the far end)."""
+    return tuple(slice(max(0, part.start - pad), part.stop + pad) for part in box)
+
+
 def burned_in_masks(pixels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(bright frame, burned-in labels): bool masks of what is not anatomy on a bone-bright radiograph. Labels are
     small saturated blobs whose core is flat at the maximum and that stand out sharply from their surroundings
@@ -165,10 +170,10 @@ def burned_in_masks(pixels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return empty, empty
     saturated = pixels >= high - SATURATED_SHARE * span
     frame = _bright_frame(pixels, saturated, LABEL_JUMP * span)
-    components, count = ndimage.label(saturated & ~frame, np.ones((3, 3), bool))
+    components, _ = ndimage.label(saturated & ~frame, np.ones((3, 3), bool))
     labels = empty.copy()
     for index, box in enumerate(ndimage.find_objects(components), start=1):
-        grown = tuple(slice(max(0, s.start - 4), s.stop + 4) for s in box)
+        grown = _around(box)
         blob = components[grown] == index
         if not LABEL_MIN_PX <= blob.sum() <= LABEL_MAX_SHARE * pixels.size:
             continue
@@ -187,7 +192,7 @@ def _painted_over(pixels: np.ndarray, labels: np.ndarray) -> np.ndarray:
 
     components, _ = ndimage.label(labels, np.ones((3, 3), bool))
     for index, box in enumerate(ndimage.find_objects(components), start=1):
-        grown = tuple(slice(max(0, s.start - 4), s.stop + 4) for s in box)
+        grown = _around(box)
         blob = components[grown] == index
         ring = ndimage.binary_dilation(blob, iterations=2) & ~labels[grown]
         window = pixels[grown]
