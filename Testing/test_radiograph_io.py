@@ -217,6 +217,14 @@ def test_dicom_without_spacing_warns_and_uses_1mm(tmp_path):
     assert any("1 mm" in w for w in image.warnings)
 
 
+def test_dicom_zero_pixel_spacing_is_refused_unless_given(tmp_path):
+    """A real CR (Clunie's RG1 chest) stores PixelSpacing 0\\0: the error says to give --spacing, which then wins."""
+    path = write_dicom(tmp_path / "pa.dcm", random_image(15), pixel_spacing=(0.0, 0.0))
+    with pytest.raises(SpacingError, match=r"PA pixel spacing in .*pa.dcm is 0 mm .*--spacing"):
+        load_radiograph(path, "PA")
+    assert load_radiograph(path, "PA", spacing_mm=0.2).spacing_mm == (0.2, 0.2)
+
+
 def test_dicom_detected_without_extension(tmp_path):
     array = random_image(14)
     path = write_dicom(tmp_path / "IM0001", array, imager_spacing=(0.2, 0.2))

@@ -11,6 +11,7 @@ columns toward the back.
 from __future__ import annotations
 
 import logging
+import math
 import os
 from dataclasses import dataclass, field, replace
 
@@ -281,12 +282,23 @@ def _choose_spacing(override, file_spacing, view, path, warnings) -> tuple[float
     if override is not None:
         return tuple(np.broadcast_to(check_spacing(override, f"{view} pixel spacing"), (2,)))
     if file_spacing is not None:
-        return tuple(np.broadcast_to(check_spacing(file_spacing, f"{view} pixel spacing in {path}"), (2,)))
+        try:
+            return tuple(np.broadcast_to(check_spacing(file_spacing, f"{view} pixel spacing in {path}"), (2,)))
+        except SpacingError as exc:
+            raise SpacingError(f"{exc}; give the real spacing with --spacing") from exc
     warnings.append(
         f"{view} image {os.path.basename(path)} has no pixel spacing; using {DEFAULT_SPACING_MM:g} mm "
         "(give the real spacing with --spacing for correct sizes in mm)"
     )
     return (DEFAULT_SPACING_MM, DEFAULT_SPACING_MM)
+
+
+def _number_or_nan(text: str) -> float:
+    """A header value as a float; NaN when it is not a number (reported by ``_choose_spacing``)."""
+    try:
+        return float(text)
+    except ValueError:
+        return math.nan
 
 
 def _reader_for(path: str):
@@ -400,12 +412,8 @@ def _read_dicom(path: str):
     for key, name in (("0028|0030", "PixelSpacing"), ("0018|1164", "ImagerPixelSpacing")):
         text = tag(key)
         if text:
-            try:
-                values = [float(v) for v in text.replace(",", "\\").split("\\") if v.strip()]
-            except ValueError as exc:
-                raise SpacingError(f"{path}: {name} {text!r} is not a number") from exc
-            spacing = check_spacing(values[:2], f"DICOM {name} in {path}")
-            history.append(f"spacing from DICOM {name} {tuple(spacing)} mm")
+            spacing = tuple(_number_or_nan(v) for v in text.replace(",", "\\").split("\\") if v.strip())[:2]
+            history.append(f"spacing from DICOM {name} {text!r}")  # checked by _choose_spacing (--spacing wins)
             break
     if tag("0028|0004").upper() == "MONOCHROME1":
         # SimpleITK (GDCM) already maps MONOCHROME1 to bone-bright values.
