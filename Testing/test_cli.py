@@ -175,6 +175,22 @@ def test_console_script_version():
     assert result.stdout.strip() == f"xrayriblungrecon {__version__}"
 
 
+def test_console_script_prints_each_load_warning_once(tmp_path):
+    """A load warning (no spacing in a PNG) is printed once per image, as "warning: ...", not logged again."""
+    from PIL import Image
+
+    rng = np.random.default_rng(4)
+    for name, width in (("pa.png", 80), ("lat.png", 90)):
+        Image.fromarray(rng.integers(0, 256, (100, width)).astype(np.uint8)).save(tmp_path / name)
+    result = subprocess.run([str(console_script()), "--quiet", "check", "--pa", str(tmp_path / "pa.png"),
+                             "--lateral", str(tmp_path / "lat.png"), "--out", str(tmp_path / "out")],
+                            capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    lines = result.stderr.splitlines()
+    assert result.stderr.count("has no pixel spacing") == 2
+    assert all(line.startswith("warning: ") for line in lines) and len(set(lines)) == len(lines)
+
+
 def test_console_script_bad_input(tmp_path, pair):
     missing = str(tmp_path / "absent.png")
     result = subprocess.run([str(console_script()), "check", "--pa", missing, "--lateral", pair[1],

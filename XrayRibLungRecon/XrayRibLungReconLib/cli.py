@@ -562,6 +562,9 @@ def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING if args.quiet else logging.INFO, format="%(message)s")
+    from . import radiograph
+
+    radiograph.logger.setLevel(logging.ERROR)  # its load warnings reach each result and are printed once, below
     try:
         return args.run(args)
     except XrayReconError as exc:
