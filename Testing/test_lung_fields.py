@@ -134,7 +134,8 @@ def test_convex_apices_fill_the_dent_of_a_rib_in_the_apex_only():
 @pytest.mark.parametrize("name, value", [("notch_closing_mm", -1.0), ("right_mediastinum_mm", -5.0),
                                          ("left_mediastinum_mm", float("nan")), ("mediastinum_extent", 1.5),
                                          ("mediastinum_evidence", -0.1), ("apex_convex_mm", -2.0),
-                                         ("costophrenic_recess_mm", -1.0)])
+                                         ("costophrenic_recess_mm", -1.0), ("left_mediastinum_evidence", 1.2),
+                                         ("apex_extent", -0.1)])
 def test_bad_lengths_and_shares_are_refused(name, value):
     with pytest.raises(XrayReconError, match=name):
         lf.LungFieldParameters(**{name: value})
@@ -256,6 +257,63 @@ def test_superior_mediastinum_prior_compares_each_row_with_its_own_lung():
     assert lower_shoulder.any() and not (kept[lower_shoulder] > 0).any()
     assert (kept[apex_rows & ~cava & (np.abs(cols - centre) > 45)] == labels[apex_rows & ~cava
                                                                          & (np.abs(cols - centre) > 45)]).all()
+
+
+def test_superior_mediastinum_prior_asks_its_own_evidence_on_the_left():
+    """A faint band bordering the left lung's medial edge (0.07 above the lung: 12 % of the spine-lung contrast
+    of 0.6) is taken off at an evidence share of 0.05 and kept at 0.2 (the aortic knob is a dense silhouette)."""
+    from XrayRibLungReconLib.lung_field_priors import superior_mediastinum_prior
+
+    image, labels, _, centre = mediastinum_phantom(0.0)
+    rows, cols = np.mgrid[0:300, 0:300]
+    band = (labels == lf.LEFT) & (cols < centre + 22) & (rows < 120)
+    image[band] = 0.32
+    same = superior_mediastinum_prior(image, labels, 1.0, 0.0, 25.0, 0.4, 0.05)
+    stricter = superior_mediastinum_prior(image, labels, 1.0, 0.0, 25.0, 0.4, 0.05, left_evidence=0.2)
+    inner = band & (cols < centre + 19) & (rows > 50) & (rows < 100)
+    assert inner.any() and not (same[inner] > 0).any()
+    assert (stricter[inner] == lf.LEFT).all()
+    assert np.array_equal(stricter[labels == lf.RIGHT], labels[labels == lf.RIGHT])  # the right side is left alone
+
+
+def test_upward_facing_border_below_the_apex_is_a_silhouette():
+    """An up-facing point is the apex (ramp rule) only in the top ``apex_extent`` of the points' height; lower down
+    (the lower edge of a notch or hilar vessel) it takes the silhouette rule ('medial'). Without rows: by normal
+    only."""
+    normals = np.array([[-1.0, 0.0], [-1.0, 0.0], [1.0, 0.0], [0.0, 1.0]])
+    rows = np.array([0.0, 80.0, 100.0, 50.0])
+    assert list(lf.boundary_classes(normals, "right")) == ["up", "up", "down", "medial"]
+    assert list(lf.boundary_classes(normals, "right", rows, 0.4)) == ["up", "medial", "down", "medial"]
+    assert list(lf.boundary_classes(normals, "left", rows, 0.4)) == ["up", "medial", "down", "lateral"]
+
+
+def test_rank_transform_ignores_the_contrast_curve():
+    """Ranks in [0, 1], ties at their middle rank, and the same ranks for any increasing contrast curve."""
+    image = np.random.default_rng(1).random((40, 50)).astype(np.float32)
+    ranks = lf.rank_transform(image)
+    assert ranks.min() == 0.0 and ranks.max() == pytest.approx(1.0)
+    assert np.array_equal(np.argsort(ranks, axis=None), np.argsort(image, axis=None))
+    for curve in (lambda x: x ** 2.0, lambda x: x ** 0.5, lambda x: np.log1p(9 * x)):
+        assert np.allclose(lf.rank_transform(curve(image).astype(np.float32)), ranks, atol=1e-6)
+    ties = lf.rank_transform(np.array([[0.0, 0.5, 0.5, 1.0]], np.float32))
+    assert np.allclose(ties, [[0.0, 0.5, 0.5, 1.0]])
+
+
+def test_segmentation_does_not_depend_on_the_display_gamma():
+    """With the default rank transform, the phantom shown with display gamma 0.6 or 2.0 gives the same lung fields;
+    on the scaled image alone (``equalize=False``) the gamma-2 fields differ."""
+    radiograph, left, right = synthetic_pa(1.5)
+    pixels = np.clip(radiograph.pixels / radiograph.pixels.max(), 0.0, 1.0)
+
+    def shown(gamma):
+        return Radiograph(1000 * pixels ** gamma, radiograph.spacing_mm, PA, "synthetic")
+
+    base = lf.segment_lung_fields(shown(1.0)).labels
+    for gamma in (0.6, 2.0):
+        assert np.array_equal(lf.segment_lung_fields(shown(gamma)).labels, base)
+    plain = lf.LungFieldParameters(equalize=False)
+    assert not np.array_equal(lf.segment_lung_fields(shown(2.0), plain).labels,
+                              lf.segment_lung_fields(shown(1.0), plain).labels)
 
 
 def test_contours_are_discretized_every_half_rbar_from_the_top():
@@ -426,3 +484,44 @@ def test_apices_cut_off_by_the_top_edge_are_kept_with_a_warning(cut):
     assert scores.dice(result.mask, truth) > 0.93
     assert any("apices are cut off" in w for w in result.warnings)
     assert result.mask[0].any()  # the fields run up to the edge
+
+
+# --- the profiles stop at the image's border margin; holes are filled -------------------------
+
+def test_profiles_stop_before_the_border_margin():
+    """A profile running up into a bright band at the top edge is held flat from the margin on, both ways."""
+    offsets = np.arange(-10.0, 10.5, 0.5)
+    centre = int(np.argmin(np.abs(offsets)))
+    points = np.stack([20.0 - offsets, np.full(offsets.size, 50.0)], axis=1)[None]  # upward from row 20
+    profile = np.linspace(0.0, 1.0, offsets.size)[None]
+    held = lf.stopped_at_border(profile, points, (100, 100), 12.0, centre)
+    within = points[0, :, 0] >= 12.0
+    np.testing.assert_array_equal(held[0, within], profile[0, within])  # rows 12 and below: as sampled
+    assert np.all(held[0, ~within] == profile[0, within][-1])  # nearer the edge: the last value before it
+    assert np.array_equal(lf.stopped_at_border(profile, points, (100, 100), 0.0, centre), profile)
+
+
+def test_an_apex_below_a_bright_top_band_stays_below_it():
+    """An apex that thins out over rows 70 to 50 (a gentle ramp) 40 px below a 10 px band with a sharp edge (as
+    on a real CR): without the margin the apex rule takes the band's steeper edge for the lung's end."""
+    pixels = np.full((200, 160), 0.8, np.float32)
+    pixels[:10] = 1.0
+    pixels[70:170, 30:70] = 0.3
+    pixels[50:70, 30:70] = np.linspace(0.8, 0.3, 20)[:, None]
+    lung = np.zeros(pixels.shape, bool)
+    lung[60:170, 30:70] = True  # the first outline: halfway up the ramp
+    kwargs = dict(spacing_px=2.0, length_px=55.0, sigma_px=1.0, rise_fraction=0.1, min_rise=0.001)
+    free = lf.refine_by_profiles(pixels, lung, "right", **kwargs)
+    kept = lf.refine_by_profiles(pixels, lung, "right", **kwargs, border_px=12.0)
+    assert np.nonzero(free.any(axis=1))[0].min() < 20
+    assert 45 <= np.nonzero(kept.any(axis=1))[0].min() <= 60
+
+
+def test_fill_holes_fills_each_lung_and_keeps_the_rest():
+    labels = np.zeros((30, 40), np.uint8)
+    labels[5:25, 2:15], labels[5:25, 25:38] = lf.LEFT, lf.RIGHT
+    labels[10:12, 6:8] = 0  # a hole in the left lung
+    labels[0:3, 18:22] = 0
+    filled = lf.fill_holes(labels)
+    assert np.all(filled[10:12, 6:8] == lf.LEFT)
+    assert np.array_equal(filled[:, 15:25], labels[:, 15:25])  # the gap between the lungs stays free

@@ -51,6 +51,7 @@ import time
 import numpy as np
 
 from XrayRibLungReconLib import lungs3d
+from XrayRibLungReconLib.errors import XrayReconError
 from XrayRibLungReconLib.geometry import volume_index_to_ras
 from XrayRibLungReconLib.lateral_borders import lateral_borders
 from XrayRibLungReconLib.lung_fields import segment_lung_fields
@@ -236,16 +237,23 @@ def automatic(ct) -> None:
 
     print(f"{'case':>16} {'dice':>6} {'msd':>6} {'hd95':>6} {'vol%':>7} {'ribs':>5}  warnings on the cage", flush=True)
     worst = {"dice": 1.0, "vol_err": 0.0}
+    failed = 0
     for spacing, rotation, noise in CASES + HELD_OUT:
         sim = simulate(ct, SimulationSettings(spacing_mm=spacing, rotation_deg=rotation, noise=noise))
-        result = reconstruct(sim.pa, sim.lateral, ReconstructionInputs(), ReconstructionOptions(volume=False))
+        try:
+            result = reconstruct(sim.pa, sim.lateral, ReconstructionInputs(), ReconstructionOptions(volume=False))
+        except XrayReconError as exc:  # the pipeline's clear refusal: a miss, and the next case still runs
+            failed += 1
+            print(f"{spacing:g}mm {rotation:+g}deg n{noise:g}".rjust(16) + f"  FAILED: {exc}", flush=True)
+            continue
         s = lung_scores(result.lungs.meshes, sim)
         cage_warnings = [w.split(" (")[0] for w in result.warnings if "rib cage ends" in w]
         print(f"{spacing:g}mm {rotation:+g}deg n{noise:g}".rjust(16)
               + f" {s['dice']:6.3f} {s['msd']:6.2f} {s['hd95']:6.1f} {s['vol_err']:+7.1f} "
               f"{len(result.rib_cage.meshes):5d}  {'; '.join(cage_warnings)}", flush=True)
         worst = {"dice": min(worst["dice"], s["dice"]), "vol_err": max(worst["vol_err"], abs(s["vol_err"]))}
-    print(f"worst: dice {worst['dice']:.3f} (target >= 0.75), volume error {worst['vol_err']:.1f} % (target <= 20)")
+    print(f"worst: dice {worst['dice']:.3f} (target >= 0.75), volume error {worst['vol_err']:.1f} % (target <= 20)"
+          + (f"; {failed} case(s) FAILED" if failed else ""))
 
 
 def main() -> None:

@@ -10,7 +10,7 @@ field stays a minimum distance (mm) from the spine's centre line. Where the prof
 the lung field closer than that, the pixels that are brighter than the lung of their own row are taken
 off, as one run from the medial border: the superior vena cava is a soft-tissue shoulder over which
 the image is only slightly brighter than lung, so the profiles' first rise often lies past it, next
-to the spine.
+to the spine. On the left the aortic knob is a dense silhouette, so a stronger evidence share can be asked there.
 
 The costophrenic recess prior: the lateral costophrenic sulcus is a narrow, deep wedge of lung between the
 chest wall and the diaphragm. The profiles, placed on normals of a smooth outline, cut it off where it narrows,
@@ -134,14 +134,16 @@ def medial_shoulder(brightness: np.ndarray, near: np.ndarray, level: float, medi
 
 
 def superior_mediastinum_prior(image: np.ndarray, labels: np.ndarray, spacing_mm: float, right_mm: float,
-                               left_mm: float, extent: float, evidence: float) -> np.ndarray:
+                               left_mm: float, extent: float, evidence: float,
+                               left_evidence: float | None = None) -> np.ndarray:
     """Lung fields with the superior mediastinum kept free (see the module docstring).
 
     In the top ``extent`` of the height both lungs share, on each row and each side, the pixels closer than
     ``right_mm`` (``left_mm``) to the spine's centre line that, smoothed ``EVIDENCE_VERTICAL_SMOOTHING_MM``
     along the rows, are brighter than that row's dark lung (the ``ROW_LUNG_PERCENTILE`` of the lung field's
     row) by ``evidence`` of the contrast between it and the spine's centre line on the row, are taken off,
-    as one run from the medial border (the vena cava's shoulder). The reference is the row's own lung, not
+    as one run from the medial border (the vena cava's shoulder; on the left ``left_evidence``, default
+    ``evidence``: the aortic knob). The reference is the row's own lung, not
     the whole upper lung field: the apices are brighter than the lung beside the vena cava. ``image`` should
     be the normalised image before any presmoothing (the spine's blurred edge is no vena cava). A distance of
     0 leaves that side alone; without a spine centre line the labels are returned unchanged.
@@ -170,7 +172,8 @@ def superior_mediastinum_prior(image: np.ndarray, labels: np.ndarray, spacing_mm
             if not near[row, cols].any():
                 continue
             lung = float(np.percentile(smooth[row, cols], ROW_LUNG_PERCENTILE))
-            level = lung + evidence * max(spine_level - lung, 0.0)
+            share = evidence if value == RIGHT or left_evidence is None else left_evidence
+            level = lung + share * max(spine_level - lung, 0.0)
             out[row, cols[medial_shoulder(smooth[row, cols], near[row, cols], level, value == RIGHT)]] = 0
     return out
 

@@ -6,13 +6,17 @@ clearing; Gaussian smoothing and re-threshold; the two largest regions; boundary
 tracing from the top-most pixel with a vertex every ``rbar / 2``; normal-profile
 refinement of the lower inner boundary. **Beyond** the paper, every boundary point
 (not only the lower inner ones) is placed by its own intensity profile with a rule for
-the part of the lung it faces (``place_boundary``), notches narrower than 30 mm are then
+the part of the lung it faces (``place_boundary``; the apex rule in the top of each field only,
+``boundary_classes``), notches narrower than 30 mm are then
 closed (``close_notches``: hilar vessels and sharp cardiophrenic angles; never where the superior mediastinum
 prior took pixels off) and the apices made convex
 (``lung_field_priors.convex_apices``: the first rib and clavicle dent them), the lateral costophrenic recesses
 followed down their dark valleys when asked (``lung_field_priors.costophrenic_recesses``, before the
 closing; off by default), and images
-finer than 1 mm are segmented on a 1 mm grid. Before the closing, the upper lung fields are
+finer than 1 mm are segmented on a 1 mm grid. The image is segmented after a rank transform (histogram
+equalisation, ``rank_transform``), so the display contrast curve of the export (gamma, window) does not change the
+result (step 1's mean threshold is then the mean rank, i.e. the median intensity; ``equalize=False`` runs the
+paper's steps on the scaled intensities). Before the closing, the upper lung fields are
 kept a minimum distance from the spine's centre line where the image is brighter than the lung of the same row
 (``lung_field_priors.superior_mediastinum_prior``: the superior vena cava's shoulder). A marker
 watershed on the gradient magnitude (``LungFieldParameters.edge_snap``) is kept as an option;
@@ -46,6 +50,10 @@ class LungFieldParameters:
 
     rbar_mm: float | None = None  # mean rib spacing; None = estimate (TYPICAL_RIB_SPACING_MM)
     presmooth_mm: float = 2.0  # Gaussian sigma before thresholding (noise)
+    # beyond: segment the rank-transformed image (rank_transform): the result no longer depends on the display
+    # contrast curve (54-setting sweep, mean accuracy at display gamma 0.8 / 1.3 / 2.0: 0.9788 / 0.9788 / 0.9772 before,
+    # 0.9792 / 0.9792 / 0.9789 with it and the two rules below). False: the paper's steps on the scaled intensities
+    equalize: bool = True
     threshold_step: float = 0.005  # threshold lowering step, fraction of the normalised range
     seed_row_fraction: float = 0.5  # the seed row, as a fraction of the image height
     min_seed_run_rbar: float = 0.4  # a dark run must be this wide to seed a lung
@@ -64,6 +72,14 @@ class LungFieldParameters:
     dense_spacing_mm: float = 2.0  # spacing of the boundary points placed by their profiles
     rise_fraction: float = 0.1  # a "first rise" is this share of the lung-to-outside contrast
     ramp_correction: float = 0.5  # share of the blur shift taken off at chest wall and apex (1: sharp steps stay)
+    # beyond: the apex rule (the lung thins out upward) is used in the top share of each field's height only; lower,
+    # an upward-facing border is a silhouette's lower edge (boundary_classes). On the sweep 0.25-0.4 gave the same
+    # fields: it stops a corner of the first outline in the hilum from being pushed 20 mm into the mediastinum
+    apex_extent: float = 0.4
+    # beyond: the profiles stop this far from the image's edge, so an edge there (a collimator's bright band, a
+    # label, the end of a crop) is not taken for the lung's. On a real CR (benchmark_real_radiograph.py) an apex
+    # 25 mm below a 4 mm band at the top went up to the band with 8 mm; on the simulated sweep 12 mm changes nothing
+    border_margin_mm: float = 12.0
     max_area_fraction: float = 0.7  # a "lung field" larger than this share of the image is refused
     working_spacing_mm: float | None = 1.0  # finer images are segmented at this spacing, then mapped back
     notch_closing_mm: float = 15.0  # beyond: close notches narrower than twice this radius (0 = off)
@@ -75,10 +91,14 @@ class LungFieldParameters:
     # trachea half-width + paratracheal stripe + vena cava (about 10 + 4 + 20 mm) and margin for rotation;
     # the row's own image evidence decides within it (on the simulated sweep 40-55 mm gave the same fields)
     right_mediastinum_mm: float = 45.0
-    left_mediastinum_mm: float = 15.0  # about the vertebral body's half-width
+    # on the left, the aortic knob and the left subclavian artery: 20-35 mm from the spine's centre line in adults
+    # (on the sweep 25-35 mm gave the same fields). The aorta is a dense silhouette, not a faint shoulder, so
+    # stronger evidence is asked for there (left_mediastinum_evidence): the thin lung beside the spine is kept
+    left_mediastinum_mm: float = 25.0
     mediastinum_extent: float = 0.4  # the top share of the lung-field height it applies to (above the hila)
     mediastinum_evidence: float = 0.05  # only pixels brighter than their row's lung by this share of the
     # row's spine-lung contrast, as one run from the medial border
+    left_mediastinum_evidence: float = 0.1  # the same share on the left
     # beyond: each lateral costophrenic recess is followed down its dark valley for at most this length (0 = off;
     # lung_field_priors.costophrenic_recesses): the sulcus is a narrow wedge the profiles cut off. Off by default:
     # 40 mm raised the 2D scores by only +0.0002 accuracy / +0.0008 Dice over the 54-setting sweep, but the 3D lungs
@@ -89,11 +109,13 @@ class LungFieldParameters:
     def __post_init__(self):
         lengths = {"notch_closing_mm": self.notch_closing_mm, "right_mediastinum_mm": self.right_mediastinum_mm,
                    "left_mediastinum_mm": self.left_mediastinum_mm, "apex_convex_mm": self.apex_convex_mm,
-                   "costophrenic_recess_mm": self.costophrenic_recess_mm}
+                   "costophrenic_recess_mm": self.costophrenic_recess_mm, "border_margin_mm": self.border_margin_mm}
         for name, value in lengths.items():
             if not np.isfinite(value) or value < 0:
                 raise InputImageError(f"{name} must be a length >= 0 mm, got {value}")
-        shares = {"mediastinum_extent": self.mediastinum_extent, "mediastinum_evidence": self.mediastinum_evidence}
+        shares = {"mediastinum_extent": self.mediastinum_extent, "mediastinum_evidence": self.mediastinum_evidence,
+                  "apex_extent": self.apex_extent,
+                  "left_mediastinum_evidence": self.left_mediastinum_evidence}
         for name, value in shares.items():
             if not np.isfinite(value) or not 0 <= value <= 1:
                 raise InputImageError(f"{name} must be a share between 0 and 1, got {value}")
@@ -108,7 +130,7 @@ class LungFieldResult:
     stages: dict[str, np.ndarray] = field(default_factory=dict)  # stage name -> bool mask
     rbar_px: float = 0.0
     rbar_source: str = ""
-    thresholds: dict[str, float] = field(default_factory=dict)
+    thresholds: dict[str, float] = field(default_factory=dict)  # on the normalised image (ranks when equalized)
     seeds_px: dict[str, tuple[int, int]] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
 
@@ -134,12 +156,28 @@ def estimate_rbar_px(radiograph: Radiograph, rbar_mm: float | None = None) -> tu
     return TYPICAL_RIB_SPACING_MM / spacing, f"estimated: typical adult rib spacing {TYPICAL_RIB_SPACING_MM:g} mm"
 
 
-def normalize_intensity(pixels: np.ndarray) -> np.ndarray:
-    """Scale to [0, 1] between the 0.5th and 99.5th percentiles (robust to text and borders)."""
+def normalize_intensity(pixels: np.ndarray, equalize: bool = False) -> np.ndarray:
+    """Scale to [0, 1] between the 0.5th and 99.5th percentiles (robust to text and borders); with ``equalize``,
+    then replace each value by its rank (``rank_transform``)."""
     low, high = np.percentile(pixels, [0.5, 99.5])
     if high <= low:
         raise InputImageError("the PA image has no contrast (it is blank)")
-    return np.clip((pixels.astype(np.float32) - low) / (high - low), 0.0, 1.0)
+    scaled = np.clip((pixels.astype(np.float32) - low) / (high - low), 0.0, 1.0)
+    return rank_transform(scaled) if equalize else scaled
+
+
+def rank_transform(image: np.ndarray) -> np.ndarray:
+    """Each pixel's mid-rank among all pixels, in [0, 1] (histogram equalisation).
+
+    Any increasing contrast curve (display gamma, window, film response) gives the same ranks, so the
+    shares of the lung-to-surroundings contrast the later steps use mean the same on every such curve.
+    Ties (8-bit images) take the middle of their ranks.
+    """
+    values = image.ravel()
+    ordered = np.sort(values)
+    below = np.searchsorted(ordered, values, side="left")
+    up_to = np.searchsorted(ordered, values, side="right")
+    return ((below + up_to - 1) / (2.0 * max(values.size - 1, 1))).reshape(image.shape).astype(np.float32)
 
 
 # --- steps 1-5 -------------------------------------------------------------------------
@@ -444,12 +482,22 @@ def outward_normals(vertices: np.ndarray, region: np.ndarray) -> np.ndarray:
     return normals
 
 
-def boundary_classes(normals: np.ndarray, side: str) -> np.ndarray:
+def boundary_classes(normals: np.ndarray, side: str, rows: np.ndarray | None = None,
+                     apex_extent: float = 1.0) -> np.ndarray:
     """Where each boundary point faces: 'lateral' (chest wall), 'medial' (mediastinum), 'up' (apex)
-    or 'down' (diaphragm), from its outward normal. The patient's left lung is on the image's right."""
+    or 'down' (diaphragm), from its outward normal. The patient's left lung is on the image's right.
+
+    Given the points' ``rows`` (px), an upward-facing point is the apex only in the top ``apex_extent`` of their
+    height; lower down it faces a silhouette from below (the lower edge of a hilar vessel or of a notch into the
+    mediastinum: the lung does not thin out upward there) and is classed 'medial'.
+    """
     toward_centre = normals[:, 1] * (-1.0 if side == "left" else 1.0)
-    return np.where(toward_centre > 0.6, "medial", np.where(toward_centre < -0.6, "lateral",
-                    np.where(normals[:, 0] < 0, "up", "down")))
+    kinds = np.where(toward_centre > 0.6, "medial", np.where(toward_centre < -0.6, "lateral",
+                     np.where(normals[:, 0] < 0, "up", "down")))
+    if rows is not None and rows.size:
+        below_apex = rows > rows.min() + apex_extent * (rows.max() - rows.min())
+        kinds = np.where((kinds == "up") & below_apex, "medial", kinds)
+    return kinds
 
 
 def place_boundary(profile: np.ndarray, offsets: np.ndarray, kind: str, rise_fraction: float, min_rise: float,
@@ -495,9 +543,11 @@ def place_boundary(profile: np.ndarray, offsets: np.ndarray, kind: str, rise_fra
 
 def refine_by_profiles(image: np.ndarray, region: np.ndarray, side: str, spacing_px: float, length_px: float,
                        sigma_px: float, rise_fraction: float, min_rise: float, presmooth_px: float = 0.0,
-                       ramp_correction: float = 1.0) -> np.ndarray:
-    """Place every boundary point of ``region`` by its profile (``place_boundary``); the
-    moves are median-filtered along the contour so a stray edge cannot pull one point away."""
+                       ramp_correction: float = 1.0, apex_extent: float = 1.0, border_px: float = 0.0) -> np.ndarray:
+    """Place every boundary point of ``region`` by its profile (``place_boundary``, the kinds from
+    ``boundary_classes`` with ``apex_extent``; each profile stopped ``border_px`` from the image's edge,
+    ``stopped_at_border``); the moves are median-filtered along the contour so a stray edge cannot pull one point
+    away."""
     from skimage import measure
 
     contours = measure.find_contours(np.pad(region.astype(np.float32), 1), 0.5)
@@ -506,11 +556,13 @@ def refine_by_profiles(image: np.ndarray, region: np.ndarray, side: str, spacing
     vertices = max(contours, key=len)[:-1] - 1.0
     vertices = vertices[:: max(1, int(round(spacing_px)))]
     normals = outward_normals(vertices, region)
-    kinds = boundary_classes(normals, side)
+    kinds = boundary_classes(normals, side, vertices[:, 0], apex_extent)
     offsets = np.arange(-length_px, length_px + 0.5, 0.5)
     smooth = ndimage.gaussian_filter(image.astype(np.float32), sigma_px)
     points = vertices[:, None, :] + offsets[None, :, None] * normals[:, None, :]
     profiles = ndimage.map_coordinates(smooth, [points[..., 0], points[..., 1]], order=1, mode="nearest")
+    if border_px > 0:
+        profiles = stopped_at_border(profiles, points, image.shape, border_px, int(np.argmin(np.abs(offsets))))
     blur_px = float(np.hypot(sigma_px, presmooth_px))  # the image was smoothed before, too
     moves = np.zeros(len(vertices))
     for index, (profile, kind) in enumerate(zip(profiles, kinds)):
@@ -518,6 +570,33 @@ def refine_by_profiles(image: np.ndarray, region: np.ndarray, side: str, spacing
         moves[index] = 0.0 if found is None else found
     moves = ndimage.median_filter(moves, size=5, mode="wrap")
     return polygon_mask(vertices + moves[:, None] * normals, image.shape)
+
+
+def stopped_at_border(profiles: np.ndarray, points: np.ndarray, shape, border_px: float, centre: int) -> np.ndarray:
+    """``profiles`` (one per row, sampled at ``points`` (row, col) px) held at their last value before they come
+    within ``border_px`` of the image's edge, both ways from the sample ``centre`` (the boundary point)."""
+    rows, cols = points[..., 0], points[..., 1]
+    near = ((rows < border_px) | (cols < border_px) | (rows > shape[0] - 1 - border_px)
+            | (cols > shape[1] - 1 - border_px))
+    out = profiles.copy()
+    index = np.arange(profiles.shape[1])[None, :].repeat(len(profiles), axis=0)
+    outward = np.where(near & (index >= centre), index, profiles.shape[1])
+    first_out = np.minimum.accumulate(outward, axis=1)  # the first near sample at or before each, outward
+    inward = np.where(near & (index <= centre), index, -1)
+    first_in = np.maximum.accumulate(inward[:, ::-1], axis=1)[:, ::-1]  # the first near one at or after, inward
+    hold_out = np.maximum(first_out - 1, centre)
+    hold_in = np.minimum(first_in + 1, centre)
+    taken = np.where(index > hold_out, hold_out, np.where(index < hold_in, hold_in, index))
+    return np.take_along_axis(out, taken, axis=1)
+
+
+def fill_holes(labels: np.ndarray) -> np.ndarray:
+    """Each lung's holes filled: a lung field is one outline, a radiologist draws none (the superior mediastinum
+    prior can leave an island behind)."""
+    out = labels.copy()
+    for value in (LEFT, RIGHT):
+        out[ndimage.binary_fill_holes(labels == value) & (labels == 0)] = value
+    return out
 
 
 # --- beyond: notches closed -------------------------------------------------------------------
@@ -599,7 +678,7 @@ def segment_lung_fields(radiograph: Radiograph, params: LungFieldParameters | No
     if params.working_spacing_mm and spacing < 0.95 * params.working_spacing_mm:
         return _at_working_spacing(radiograph, params, progress)
     rbar_px, rbar_source = estimate_rbar_px(radiograph, params.rbar_mm)
-    image = unsmoothed = normalize_intensity(radiograph.pixels)
+    image = unsmoothed = normalize_intensity(radiograph.pixels, params.equalize)
     if params.presmooth_mm > 0:
         image = ndimage.gaussian_filter(image, params.presmooth_mm / spacing)
     report(0.1, "mean threshold and seeds")
@@ -643,7 +722,8 @@ def segment_lung_fields(radiograph: Radiograph, params: LungFieldParameters | No
         for side, value in (("left", LEFT), ("right", RIGHT)):
             region = refine_by_profiles(image, labels == value, side, params.dense_spacing_mm / spacing, length_px,
                                         sigma_px, params.rise_fraction, min_rise, params.presmooth_mm / spacing,
-                                        params.ramp_correction)
+                                        params.ramp_correction, params.apex_extent,
+                                        params.border_margin_mm / spacing)
             final[region & (final == 0)] = value
             contours[side] = trace_contour(final == value, vertex_px)
         stages["refined"] = final > 0
@@ -660,7 +740,7 @@ def segment_lung_fields(radiograph: Radiograph, params: LungFieldParameters | No
         before_prior = final
         final = superior_mediastinum_prior(unsmoothed, final, spacing, params.right_mediastinum_mm,
                                            params.left_mediastinum_mm, params.mediastinum_extent,
-                                           params.mediastinum_evidence)
+                                           params.mediastinum_evidence, params.left_mediastinum_evidence)
         taken_off = (before_prior > 0) & (final == 0)
         contours = {side: trace_contour(final == value, vertex_px) for side, value in (("left", LEFT),
                                                                                        ("right", RIGHT))}
@@ -676,6 +756,13 @@ def segment_lung_fields(radiograph: Radiograph, params: LungFieldParameters | No
         contours = {side: trace_contour(final == value, vertex_px) for side, value in (("left", LEFT),
                                                                                        ("right", RIGHT))}
         stages["closed"] = final > 0
+    filled = fill_holes(final)
+    if (filled != final).any():
+        final = filled
+        last = list(stages)[-1]
+        stages[last] = final > 0
+        contours = {side: trace_contour(final == value, vertex_px) for side, value in (("left", LEFT),
+                                                                                       ("right", RIGHT))}
     check_plausible(image, final, params, rbar_px)
     report(1.0, "lung fields done")
     return LungFieldResult(final, contours, stages, rbar_px, rbar_source,
