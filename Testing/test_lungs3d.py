@@ -508,3 +508,18 @@ def test_lungs_reach_over_a_cage_of_the_middle_ribs_only():
     for side in lungs3d.SIDES:
         assert part.volumes_ml[side] == pytest.approx(whole.volumes_ml[side], rel=0.1)
     assert any("rib cage ends" in w for w in part.warnings) and not any("rib cage ends" in w for w in whole.warnings)
+
+
+def test_each_side_reaches_over_its_field_when_only_the_other_side_has_ribs_there():
+    """Ribs over the whole height on the right, only at S -109..-91 on the left: the hull of both spans every row, so
+    the whole-cage completion sees nothing missing, but its left half is a thin sliver above and below the left
+    ribs. The left half is completed from its own ribs (``sides_over_fields``), and the left side is warned about."""
+    right = box_points((-60.0, -180.0, -170.0), (-10.0, -20.0, -30.0), 5)
+    left = box_points((-230.0, -180.0, -104.0), (-150.0, -20.0, -96.0), 5)
+    mask = two_lung_mask()
+    options = lungs3d.LungOptions(**NO_PRIORS)
+    whole = lungs3d.reconstruct_lungs(mask, cage_points(), FRAME, options=options)
+    lopsided = lungs3d.reconstruct_lungs(mask, np.vstack([right, left]), FRAME, options=options)
+    assert lopsided.volumes_ml["left"] > 0.93 * whole.volumes_ml["left"]  # 0.91 without the completion by side
+    assert any("rib cage on the left ends" in w for w in lopsided.warnings)
+    assert not any("rib cage on the right" in w for w in lopsided.warnings)

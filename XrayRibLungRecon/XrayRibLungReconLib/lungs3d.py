@@ -668,7 +668,8 @@ def rib_descent_mm(points: np.ndarray) -> float:
     return max(0.0, float(np.median(points[a <= back, 2]) - np.median(points[a >= front, 2])))
 
 
-def cage_over_fields(cage: np.ndarray, field_rows: np.ndarray, descent_rows: int) -> np.ndarray:
+def cage_over_fields(cage: np.ndarray, field_rows: np.ndarray, descent_rows: int,
+                     covered_rows: np.ndarray | None = None) -> np.ndarray:
     """The rib-cage mask (work grid) completed over the rows ``field_rows`` (bool per grid row) it does not reach.
 
     Where ribs were not found above or below (automatic seeds find the middle ribs first), the cage of the
@@ -677,9 +678,10 @@ def cage_over_fields(cage: np.ndarray, field_rows: np.ndarray, descent_rows: int
     section is made the union of the cross-sections within ``descent_rows`` above and below (the chest's
     section changes little over one rib's descent); beyond, the outermost cross-section of at least half the
     largest area is copied outward (the end caps taper), and the PA and lateral fields bound the rest. A cage
-    reaching over the rows is kept as it is.
+    reaching over the rows is kept as it is. ``covered_rows`` (bool per grid row): the rows the ribs themselves
+    reach, when the cage's own rows say too much (``sides_over_fields``: half of a hull that spans both sides).
     """
-    rows = np.nonzero(cage.any(axis=(1, 2)))[0]
+    rows = np.nonzero(cage.any(axis=(1, 2)) if covered_rows is None else covered_rows)[0]
     needed = np.nonzero(field_rows)[0]
     if not rows.size or not needed.size or (needed.min() >= rows.min() and needed.max() <= rows.max()):
         return cage
@@ -704,6 +706,43 @@ def cage_gaps_mm(points: np.ndarray, lung_mask_pa: np.ndarray, frame: ImageFrame
     top_s, bottom_s = -(rows.min() + 0.5) * frame.spacing_mm, -(rows.max() + 0.5) * frame.spacing_mm
     s = points[:, 2]
     return max(0.0, top_s - float(s.max())), max(0.0, float(s.min()) - bottom_s)
+
+
+def points_by_side(points: np.ndarray, fields: dict[str, np.ndarray], frame: ImageFrame) -> dict[str, np.ndarray]:
+    """The interior points (RAS mm) on each lung's side of the midline halfway between the PA fields' centroid
+    columns (the patient's left has the smaller R)."""
+    middle = 0.5 * (field_centre_r_mm(fields["left"], frame) + field_centre_r_mm(fields["right"], frame))
+    return {"left": points[points[:, 0] < middle], "right": points[points[:, 0] >= middle]}
+
+
+def sides_over_fields(cage: np.ndarray, side_points: dict[str, np.ndarray], field_rows: dict[str, np.ndarray],
+                      middle_r_mm: float, grid: WorkGrid, descent_rows: int) -> np.ndarray:
+    """The cage mask completed on each side of the midline (R ``middle_r_mm``) over that lung's ``field_rows`` (bool
+    per grid row) where that side's own ribs (``side_points``, RAS mm) end more than ``GAP_WARNING_MM`` short.
+
+    The Delaunay hull of both sides' ribs spans the heights of either side's ribs: with ribs 3-8 found on the right
+    and only 5-7 on the left, its left half above and below the left ribs is a thin convex sliver, the whole-cage
+    completion (``cage_over_fields``) sees nothing missing, and the left lung lost half its volume. Each such
+    half is completed like a partial cage (``cage_over_fields`` with the rows its own ribs cover)."""
+    out = cage.copy()
+    j = np.arange(cage.shape[1])
+    middle_j = -middle_r_mm / grid.voxel_mm - 0.5
+    gap = GAP_WARNING_MM / grid.voxel_mm
+    for side in SIDES:
+        points, needed = side_points[side], np.nonzero(field_rows[side])[0]
+        if not len(points) or not needed.size:
+            continue
+        top, bottom = (-points[:, 2].max() / grid.voxel_mm - 0.5), (-points[:, 2].min() / grid.voxel_mm - 0.5)
+        if needed.min() >= top - gap and needed.max() <= bottom + gap:
+            continue
+        columns = j > middle_j if side == "left" else j <= middle_j
+        half = np.zeros_like(cage)
+        half[:, columns] = cage[:, columns]
+        covered = np.zeros(cage.shape[0], bool)
+        covered[max(int(np.ceil(top)), 0):max(int(np.floor(bottom)) + 1, 0)] = True
+        if covered.any():
+            out[:, columns] |= cage_over_fields(half, field_rows[side], descent_rows, covered)[:, columns]
+    return out
 
 
 def image_on_grid(image: np.ndarray, frame: ImageFrame, grid: WorkGrid, view: str, order: int = 1) -> np.ndarray:
@@ -940,6 +979,13 @@ def reconstruct_lungs(lung_mask_pa: np.ndarray, interior_points: np.ndarray, fra
         warnings.append(f"the rib cage ends {above_mm:.0f} mm below the lung fields' top and {below_mm:.0f} mm above "
                         "their bottom (ribs not found there): the lungs there are bounded by the lung fields and the "
                         "cage's end cross-sections")
+    elif options.method == "support":
+        for side, side_points in points_by_side(points, fields, frame).items():
+            above_mm, below_mm = cage_gaps_mm(side_points, fields[side], frame) if len(side_points) else (0.0, 0.0)
+            if max(above_mm, below_mm) > GAP_WARNING_MM:
+                warnings.append(f"the rib cage on the {side} ends {above_mm:.0f} mm below the {side} lung field's top "
+                                f"and {below_mm:.0f} mm above its bottom (ribs not found there): that lung is bounded "
+                                "there by its field and the cage's end cross-sections on its side")
     report(0.05, "extruding the PA lung fields")
     t = time.perf_counter()
     a_range = _depth_range(points, borders, frame, options.depth_margin_mm)
@@ -968,7 +1014,7 @@ def reconstruct_lungs(lung_mask_pa: np.ndarray, interior_points: np.ndarray, fra
         report(0.4, "lung support: rib cage, PA fields" + (", lateral field" if lateral_lung_mask is not None else ""))
         t = time.perf_counter()
         raw = lung_support_meshes(fields, hull, frame, options, lateral_lung_mask, rotation_deg, prior_rotation_deg,
-                                  rib_descent_mm(points))
+                                  rib_descent_mm(points), points_by_side(points, fields, frame))
         stages["support"] = raw
         timings["support"] = time.perf_counter() - t
 
@@ -1085,6 +1131,15 @@ def posterior_medial_band(region: np.ndarray, side: str, frame: ImageFrame, grid
     return medial_widening(region, side, frame, grid, cage, allowed)
 
 
+def _with_recess(rows: np.ndarray, recess_rows: int) -> np.ndarray:
+    """Field rows (bool per grid row) continued ``recess_rows`` below their bottom (the posterior recess)."""
+    rows = rows.copy()
+    bottom = np.nonzero(rows)[0].max(initial=-1)
+    if bottom >= 0:
+        rows[bottom:bottom + 1 + recess_rows] = True
+    return rows
+
+
 def _within_lateral(volume: np.ndarray, lateral_grid: np.ndarray | None) -> np.ndarray:
     """Bool grid ``volume`` cut by a lateral field on the grid's (S, A) (``mask_on_grid``), extruded along R; as it
     is without one."""
@@ -1093,7 +1148,8 @@ def _within_lateral(volume: np.ndarray, lateral_grid: np.ndarray | None) -> np.n
 
 def lung_support_meshes(fields: dict[str, np.ndarray], hull: vtkPolyData, frame: ImageFrame, options: LungOptions,
                         lateral_lung_mask: np.ndarray | None = None, rotation_deg: float = 0.0,
-                        prior_rotation_deg: float = 0.0, descent_mm: float = 0.0) -> dict[str, vtkPolyData]:
+                        prior_rotation_deg: float = 0.0, descent_mm: float = 0.0,
+                        side_points: dict[str, np.ndarray] | None = None) -> dict[str, vtkPolyData]:
     """Per lung, the closed surface of the voxels inside the rib-cage hull, the extruded PA support field
     (``support_fields``) and, when given, the extruded lateral lung field. Anatomical priors (``LungOptions``):
     below the field only the back ``posterior_down_fraction`` of the depth, to ``bottom_margin_mm`` below
@@ -1105,7 +1161,9 @@ def lung_support_meshes(fields: dict[str, np.ndarray], hull: vtkPolyData, frame:
     With ``posterior_down_fraction`` 0 and a lateral field every column continues to the image bottom.
     ``rotation_deg``: the patient's rotation; each lung takes its part of the lateral field
     (``lateral_fields_per_lung``). A cage that does not reach over the fields (ribs not found above or below)
-    is completed by ``cage_over_fields`` with the ribs' ``descent_mm`` (``rib_descent_mm``)."""
+    is completed by ``cage_over_fields`` with the ribs' ``descent_mm`` (``rib_descent_mm``), and with
+    ``side_points`` (``points_by_side``) each side whose own ribs do not reach over its lung field
+    (``sides_over_fields``)."""
     grid = work_grid(frame, options.voxel_mm)
     lateral = lateral_down = None
     if lateral_lung_mask is not None:
@@ -1115,11 +1173,16 @@ def lung_support_meshes(fields: dict[str, np.ndarray], hull: vtkPolyData, frame:
                                                    rotation_deg)
     margin_mm = options.bottom_margin_mm if lateral_lung_mask is None else options.bottom_margin_lateral_mm
     margin_px = None if margin_mm is None else margin_mm / frame.spacing_mm
-    field_rows = np.any([mask_on_grid(fields[side], frame, grid, "pa").any(axis=1) for side in SIDES], axis=0)
-    bottom = np.nonzero(field_rows)[0].max(initial=-1)
-    if bottom >= 0:  # the posterior recess reaches below the fields
-        field_rows[bottom:bottom + 1 + int(round((margin_mm or 0.0) / grid.voxel_mm))] = True
-    cage = cage_over_fields(hull_mask(hull, grid), field_rows, int(round(descent_mm / grid.voxel_mm)))
+    recess_rows = int(round((margin_mm or 0.0) / grid.voxel_mm))
+    side_rows = {side: _with_recess(mask_on_grid(fields[side], frame, grid, "pa").any(axis=1), recess_rows)
+                 for side in SIDES}
+    field_rows = _with_recess(np.any([mask_on_grid(fields[side], frame, grid, "pa").any(axis=1) for side in SIDES],
+                                     axis=0), recess_rows)
+    descent_rows = int(round(descent_mm / grid.voxel_mm))
+    cage = cage_over_fields(hull_mask(hull, grid), field_rows, descent_rows)
+    if side_points is not None:
+        middle = 0.5 * (field_centre_r_mm(fields["left"], frame) + field_centre_r_mm(fields["right"], frame))
+        cage = sides_over_fields(cage, side_points, side_rows, middle, grid, descent_rows)
     posterior_down = options.extend_down and options.posterior_down_fraction > 0
     extend = options.extend_down and lateral_lung_mask is not None and not posterior_down
     regions = support_fields(fields, options.convex_fields, extend, margin_px if extend else None)
