@@ -708,11 +708,15 @@ def cage_gaps_mm(points: np.ndarray, lung_mask_pa: np.ndarray, frame: ImageFrame
     return max(0.0, top_s - float(s.max())), max(0.0, float(s.min()) - bottom_s)
 
 
-def points_by_side(points: np.ndarray, fields: dict[str, np.ndarray], frame: ImageFrame) -> dict[str, np.ndarray]:
-    """The interior points (RAS mm) on each lung's side of the midline halfway between the PA fields' centroid
-    columns (the patient's left has the smaller R)."""
-    middle = 0.5 * (field_centre_r_mm(fields["left"], frame) + field_centre_r_mm(fields["right"], frame))
-    return {"left": points[points[:, 0] < middle], "right": points[points[:, 0] >= middle]}
+def fields_middle_r_mm(fields: dict[str, np.ndarray], frame: ImageFrame) -> float:
+    """R (RAS mm) halfway between the two PA fields' centroid columns: the midline the sides are split at."""
+    return 0.5 * (field_centre_r_mm(fields["left"], frame) + field_centre_r_mm(fields["right"], frame))
+
+
+def points_by_side(points: np.ndarray, middle_r_mm: float) -> dict[str, np.ndarray]:
+    """The interior points (RAS mm) on each side of the midline at R ``middle_r_mm`` (the patient's left has the
+    smaller R)."""
+    return {"left": points[points[:, 0] < middle_r_mm], "right": points[points[:, 0] >= middle_r_mm]}
 
 
 def sides_over_fields(cage: np.ndarray, side_points: dict[str, np.ndarray], field_rows: dict[str, np.ndarray],
@@ -725,23 +729,19 @@ def sides_over_fields(cage: np.ndarray, side_points: dict[str, np.ndarray], fiel
     completion (``cage_over_fields``) sees nothing missing, and the left lung lost half its volume. Each such
     half is completed like a partial cage (``cage_over_fields`` with the rows its own ribs cover)."""
     out = cage.copy()
-    j = np.arange(cage.shape[1])
-    middle_j = -middle_r_mm / grid.voxel_mm - 0.5
-    gap = GAP_WARNING_MM / grid.voxel_mm
+    s, r = grid.centres_ras(0), grid.centres_ras(1)
     for side in SIDES:
-        points, needed = side_points[side], np.nonzero(field_rows[side])[0]
+        points, needed = side_points[side], s[field_rows[side]]
         if not len(points) or not needed.size:
             continue
-        top, bottom = (-points[:, 2].max() / grid.voxel_mm - 0.5), (-points[:, 2].min() / grid.voxel_mm - 0.5)
-        if needed.min() >= top - gap and needed.max() <= bottom + gap:
+        top, bottom = points[:, 2].max(), points[:, 2].min()
+        covered = (s <= top) & (s >= bottom)
+        if not covered.any() or (needed.max() <= top + GAP_WARNING_MM and needed.min() >= bottom - GAP_WARNING_MM):
             continue
-        columns = j > middle_j if side == "left" else j <= middle_j
+        columns = r < middle_r_mm if side == "left" else r >= middle_r_mm
         half = np.zeros_like(cage)
         half[:, columns] = cage[:, columns]
-        covered = np.zeros(cage.shape[0], bool)
-        covered[max(int(np.ceil(top)), 0):max(int(np.floor(bottom)) + 1, 0)] = True
-        if covered.any():
-            out[:, columns] |= cage_over_fields(half, field_rows[side], descent_rows, covered)[:, columns]
+        out[:, columns] |= cage_over_fields(half, field_rows[side], descent_rows, covered)[:, columns]
     return out
 
 
@@ -980,7 +980,7 @@ def reconstruct_lungs(lung_mask_pa: np.ndarray, interior_points: np.ndarray, fra
                         "their bottom (ribs not found there): the lungs there are bounded by the lung fields and the "
                         "cage's end cross-sections")
     elif options.method == "support":
-        for side, side_points in points_by_side(points, fields, frame).items():
+        for side, side_points in points_by_side(points, fields_middle_r_mm(fields, frame)).items():
             above_mm, below_mm = cage_gaps_mm(side_points, fields[side], frame) if len(side_points) else (0.0, 0.0)
             if max(above_mm, below_mm) > GAP_WARNING_MM:
                 warnings.append(f"the rib cage on the {side} ends {above_mm:.0f} mm below the {side} lung field's top "
@@ -1014,7 +1014,7 @@ def reconstruct_lungs(lung_mask_pa: np.ndarray, interior_points: np.ndarray, fra
         report(0.4, "lung support: rib cage, PA fields" + (", lateral field" if lateral_lung_mask is not None else ""))
         t = time.perf_counter()
         raw = lung_support_meshes(fields, hull, frame, options, lateral_lung_mask, rotation_deg, prior_rotation_deg,
-                                  rib_descent_mm(points), points_by_side(points, fields, frame))
+                                  rib_descent_mm(points), points_by_side(points, fields_middle_r_mm(fields, frame)))
         stages["support"] = raw
         timings["support"] = time.perf_counter() - t
 
@@ -1173,16 +1173,15 @@ def lung_support_meshes(fields: dict[str, np.ndarray], hull: vtkPolyData, frame:
                                                    rotation_deg)
     margin_mm = options.bottom_margin_mm if lateral_lung_mask is None else options.bottom_margin_lateral_mm
     margin_px = None if margin_mm is None else margin_mm / frame.spacing_mm
-    recess_rows = int(round((margin_mm or 0.0) / grid.voxel_mm))
-    side_rows = {side: _with_recess(mask_on_grid(fields[side], frame, grid, "pa").any(axis=1), recess_rows)
-                 for side in SIDES}
-    field_rows = _with_recess(np.any([mask_on_grid(fields[side], frame, grid, "pa").any(axis=1) for side in SIDES],
-                                     axis=0), recess_rows)
+    recess_rows = int(round((margin_mm or 0.0) / grid.voxel_mm))  # the posterior recess reaches below the fields
+    pa_rows = {side: mask_on_grid(fields[side], frame, grid, "pa").any(axis=1) for side in SIDES}
     descent_rows = int(round(descent_mm / grid.voxel_mm))
-    cage = cage_over_fields(hull_mask(hull, grid), field_rows, descent_rows)
+    cage = cage_over_fields(hull_mask(hull, grid), _with_recess(pa_rows["left"] | pa_rows["right"], recess_rows),
+                            descent_rows)
     if side_points is not None:
-        middle = 0.5 * (field_centre_r_mm(fields["left"], frame) + field_centre_r_mm(fields["right"], frame))
-        cage = sides_over_fields(cage, side_points, side_rows, middle, grid, descent_rows)
+        cage = sides_over_fields(cage, side_points, {side: _with_recess(rows, recess_rows)
+                                                     for side, rows in pa_rows.items()},
+                                 fields_middle_r_mm(fields, frame), grid, descent_rows)
     posterior_down = options.extend_down and options.posterior_down_fraction > 0
     extend = options.extend_down and lateral_lung_mask is not None and not posterior_down
     regions = support_fields(fields, options.convex_fields, extend, margin_px if extend else None)
