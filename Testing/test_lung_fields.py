@@ -525,3 +525,14 @@ def test_fill_holes_fills_each_lung_and_keeps_the_rest():
     filled = lf.fill_holes(labels)
     assert np.all(filled[10:12, 6:8] == lf.LEFT)
     assert np.array_equal(filled[:, 15:25], labels[:, 15:25])  # the gap between the lungs stays free
+
+
+def test_a_lateral_image_given_as_the_pa_is_refused():
+    """In a lateral view the spaces behind the sternum and behind the heart look like two dark lungs, but their tops
+    lie 68 % of the taller one's height apart (PA apices: 0-16 % on 70 simulated and perturbed images and a real CR)."""
+    sample = Path(__file__).resolve().parents[1] / "Resources" / "SampleData" / "XrayRibLungRecon-Lateral.nrrd"
+    from XrayRibLungReconLib.radiograph import load_radiograph
+
+    lateral = load_radiograph(sample, PA)
+    with pytest.raises(XrayReconError, match="not two lungs side by side"):
+        lf.segment_lung_fields(lateral)

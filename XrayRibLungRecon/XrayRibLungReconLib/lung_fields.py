@@ -629,6 +629,7 @@ def close_notches(labels: np.ndarray, radius_px: float, keep_free: np.ndarray | 
 MIN_LUNG_AREA_FRACTION = 0.02  # each lung field covers at least this share of a PA chest image
 MIN_LUNG_CONTRAST = 0.08  # lungs are darker than their surroundings by this share of the range
 MAX_HEIGHT_RATIO = 2.0  # the two lung fields' heights differ by less than this factor
+MAX_APEX_OFFSET = 0.4  # their tops lie closer than this share of the taller one's height (apices side by side)
 
 
 def lung_contrast(image: np.ndarray, lungs: np.ndarray, ring_px: int) -> float:
@@ -642,7 +643,7 @@ def check_plausible(image: np.ndarray, labels: np.ndarray, params: LungFieldPara
     area = float((labels > 0).mean())
     if area > params.max_area_fraction:
         raise MaskError(f"the lung fields cover {100 * area:.0f} % of the image: not a plausible PA chest image")
-    heights = []
+    heights, tops = [], []
     for value, side in ((LEFT, "left"), (RIGHT, "right")):
         region = labels == value
         if region.mean() < MIN_LUNG_AREA_FRACTION:
@@ -650,8 +651,14 @@ def check_plausible(image: np.ndarray, labels: np.ndarray, params: LungFieldPara
                             "no second lung found (a lateral image, an inverted or blank image?)")
         rows = np.flatnonzero(region.any(axis=1))
         heights.append(rows[-1] - rows[0] + 1)
+        tops.append(rows[0])
     if max(heights) > MAX_HEIGHT_RATIO * min(heights):
         raise MaskError(f"the two lung fields are {heights[0]} and {heights[1]} px high: not a pair of lungs")
+    apart = abs(tops[0] - tops[1]) / max(heights)
+    if apart > MAX_APEX_OFFSET:
+        raise MaskError(f"the two dark regions' tops are {abs(tops[0] - tops[1])} px apart, {100 * apart:.0f} % of the "
+                        "taller one's height: not two lungs side by side (a lateral image given as the PA? in a "
+                        "lateral view the spaces behind the sternum and behind the heart look like two lungs)")
     contrast = lung_contrast(image, labels > 0, int(0.5 * rbar_px))
     if contrast < MIN_LUNG_CONTRAST:
         raise MaskError(f"the lung fields are hardly darker than their surroundings (contrast {contrast:.2f}): "
