@@ -201,3 +201,14 @@ def test_console_script_bad_input(tmp_path, pair):
     assert lines[0].startswith("error:")
     assert "not found" in lines[0] and "absent.png" in lines[0]
     assert "Traceback" not in result.stderr
+
+
+def test_reconstruct_with_the_views_swapped_names_that_cause(tmp_path, capsys):
+    """The lateral given as the PA: refused at the lung fields with the swap named, and without the appearance
+    checks' guesses (the PA given as the lateral looks "mirrored") appended."""
+    sample = Path(__file__).resolve().parents[1] / "Resources" / "SampleData"
+    argv = ["reconstruct", "--pa", str(sample / "XrayRibLungRecon-Lateral.nrrd"),
+            "--lateral", str(sample / "XrayRibLungRecon-PA.nrrd"), "--out", str(tmp_path / "out"), "--no-volume"]
+    assert main(argv) == 2
+    line = error_line(capsys)
+    assert "not two lungs side by side" in line and "likely cause" not in line

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from . import __version__
-from .errors import XrayReconError
+from .errors import ViewError, XrayReconError
 
 logger = logging.getLogger("xrayriblungrecon")
 
@@ -97,6 +97,8 @@ def naming_appearance(*radiographs):
 
     try:
         yield
+    except ViewError:
+        raise  # it names its cause (the views swapped); the images' appearance would only muddle it
     except XrayReconError as exc:
         doubts = [message for radiograph in radiographs for message in appearance_warnings(radiograph)]
         if doubts:

@@ -15,6 +15,10 @@ class InputImageError(XrayReconError):
     """A radiograph cannot be used: unreadable, too small, constant, a 3D volume..."""
 
 
+class ViewError(InputImageError):
+    """The image is the other view (a lateral given as the PA): the message names that cause itself."""
+
+
 class SpacingError(XrayReconError):
     """A pixel or voxel spacing is zero, negative, NaN or infinite."""
 

@@ -35,7 +35,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import ndimage
 
-from .errors import InputImageError, MaskError
+from .errors import InputImageError, MaskError, ViewError
 from .geometry import ImageFrame
 from .radiograph import PA, Radiograph
 
@@ -656,7 +656,7 @@ def check_plausible(image: np.ndarray, labels: np.ndarray, params: LungFieldPara
         raise MaskError(f"the two lung fields are {heights[0]} and {heights[1]} px high: not a pair of lungs")
     apart = abs(tops[0] - tops[1]) / max(heights)
     if apart > MAX_APEX_OFFSET:
-        raise MaskError(f"the two dark regions' tops are {abs(tops[0] - tops[1])} px apart, {100 * apart:.0f} % of the "
+        raise ViewError(f"the two dark regions' tops are {abs(tops[0] - tops[1])} px apart, {100 * apart:.0f} % of the "
                         "taller one's height: not two lungs side by side (a lateral image given as the PA? in a "
                         "lateral view the spaces behind the sternum and behind the heart look like two lungs)")
     contrast = lung_contrast(image, labels > 0, int(0.5 * rbar_px))
