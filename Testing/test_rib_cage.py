@@ -371,3 +371,21 @@ def test_border_depth_is_read_at_the_lateral_row_of_the_same_height():
     assert frame.lateral_pixel_to_ras(55.0, 0.0)[2] == pytest.approx(frame.pa_pixel_to_ras(35.0, 0.0)[2])
     assert border_a_mm(border, 35.0, frame, tolerance_px=0.0) == pytest.approx(-(155.0 + 0.5))
     assert np.isnan(border_a_mm(border, 55.0, frame, tolerance_px=0.0))  # lateral row 75: below the border
+
+
+def test_a_rib_whose_own_depth_scale_is_implausible_takes_its_neighbours(case, monkeypatch):
+    """A template that would need a depth scale outside ``DEPTH_SCALE_RANGE`` to meet the borders is not clamped
+    (that kept the misfit) but takes the scale of the nearest rib that fits, as a rib short of the front border."""
+    from XrayRibLungReconLib import rib_cage
+
+    masks, _, measurements, borders = case
+    own = reconstruct_rib_cage(masks, measurements, borders, FRAME)
+    scales = {name: info["depth_scale"] for name, info in own.diagnostics.items()}
+    middle = float(np.median(list(scales.values())))
+    monkeypatch.setattr(rib_cage, "DEPTH_SCALE_RANGE", (middle - 0.02, middle + 0.02))
+    narrow = reconstruct_rib_cage(masks, measurements, borders, FRAME)
+    refused = [name for name, scale in scales.items() if abs(scale - middle) > 0.02]
+    assert refused and set(narrow.meshes) == set(own.meshes)
+    for name in refused:
+        info = narrow.diagnostics[name]
+        assert "depth_scale_from" in info and abs(info["depth_scale"] - middle) <= 0.02 + 1e-9

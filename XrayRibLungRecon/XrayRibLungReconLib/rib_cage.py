@@ -68,7 +68,9 @@ END_TAPER_RAD = np.pi / 8  # shortest span of t over which a rotated rib's anter
 MIN_CHEST_DEPTH_MM = 40.0  # a rib's border points closer than this in A are not a usable depth
 ROTATION_REFERENCES = ("lateral_arcs", "anterior_ends")  # estimate_rotation's references for the spine
 MAX_ROTATION_DEG = 20.0  # beyond this a chest radiograph pair is not a PA/lateral pair (estimates are clamped)
-DEPTH_SCALE_RANGE = (0.4, 2.5)  # anatomically plausible A scale of a template (warn and clamp outside)
+DEPTH_SCALE_RANGE = (0.4, 2.5)  # anatomically plausible A scale of a template: outside it the rib's own fit is
+#   refused and it takes its nearest rib's scale, like a rib that does not reach the front border (clamping kept the
+#   misfit: with nothing clicked, a right rib 3 measured at a 20 mm rib radius needed 2.8 and was clamped to 2.5)
 SPINE_ANGLE_MM = 20.0  # the rib angle lies about this far lateral of the rib head (PA, mm)
 MAX_SPINE_OFFSET_MM = 40.0  # a rib head further than this in front of the rib's rear-most point is not anatomical
 
@@ -687,8 +689,8 @@ def fit_depth_to_borders(template: RibTemplate, borders: dict, frame: ImageFrame
         scale = (front_target - rear_target) / extent
         lo, hi = DEPTH_SCALE_RANGE
         if not lo <= scale <= hi:
-            info["depth_scale_clamped_from"] = float(scale)
-            scale = float(np.clip(scale, lo, hi))
+            raise GeometryError(f"its depth scale to the borders would be {scale:.2f} (plausible {lo:g}-{hi:g}): "
+                                "its template does not fit the borders")
     offset = rear_target - scale * targets["rear_a"]
     centres, radial, up = template.centres.copy(), template.radial.copy(), template.up.copy()
     centres[:, 1] = offset + scale * centres[:, 1]
