@@ -536,3 +536,25 @@ def test_a_lateral_image_given_as_the_pa_is_refused():
     lateral = load_radiograph(sample, PA)
     with pytest.raises(XrayReconError, match="not two lungs side by side"):
         lf.segment_lung_fields(lateral)
+
+
+@pytest.mark.parametrize("pad", [40, 90])
+def test_a_black_frame_around_the_image_is_left_out_of_the_mean_threshold(pad):
+    """Padding added by an export (a uniform black frame) would draw the paper's mean threshold below the lungs and
+    both seeds into the frame; it is left out of the mean (``uniform_frame``)."""
+    radiograph, _, _ = synthetic_pa(1.5)
+    base = lf.segment_lung_fields(radiograph).mask
+    padded = Radiograph(np.pad(radiograph.pixels, pad, constant_values=float(radiograph.pixels.min())),
+                        radiograph.spacing_mm, PA, "padded")
+    mask = lf.segment_lung_fields(padded).mask
+    assert scores.dice(mask[pad:-pad, pad:-pad], base) > 0.97 and not mask[:pad].any()
+
+
+def test_uniform_frame_is_the_edge_rows_and_columns_at_the_darkest_value():
+    pixels = np.full((400, 300), 10.0)
+    pixels[60:360, 40:290] = np.random.default_rng(2).uniform(20, 200, (300, 250))
+    pixels[100, 20] = 150.0  # a stray pixel (a quarter of a percent of its column) does not stop it
+    frame = lf.uniform_frame(pixels)
+    assert frame[:60].all() and frame[360:].all() and frame[:, :40].all() and frame[:, 290:].all()
+    assert not frame[60:360, 40:290].any()
+    assert not lf.uniform_frame(np.random.default_rng(3).uniform(0, 1, (50, 50))).any()

@@ -182,9 +182,32 @@ def rank_transform(image: np.ndarray) -> np.ndarray:
 
 # --- steps 1-5 -------------------------------------------------------------------------
 
-def mean_threshold(image: np.ndarray) -> float:
-    """Step 1: the image's mean intensity; darker pixels are lung candidates."""
-    return float(image.mean())
+def mean_threshold(image: np.ndarray, frame: np.ndarray | None = None) -> float:
+    """Step 1: the image's mean intensity; darker pixels are lung candidates. ``frame`` (bool, the image's shape):
+    pixels left out of the mean (``uniform_frame``: padding would draw it below the lungs)."""
+    if frame is None or not frame.any() or frame.all():
+        return float(image.mean())
+    return float(image[~frame].mean())
+
+
+FRAME_SHARE = 0.995  # a padding row or column has this share of its pixels exactly at the image's darkest value
+
+
+def uniform_frame(pixels: np.ndarray) -> np.ndarray:
+    """Bool mask of the rows and columns along the image's edges that are (``FRAME_SHARE``) exactly at its darkest
+    value: padding added by an export. A 60 px black frame on a 360 px simulation drew the mean below the lungs and
+    both seeds into the frame; outside air in a radiograph is noisy, never a whole uniform row."""
+    at_floor = np.asarray(pixels) == np.min(pixels)
+
+    def from_edges(flags):
+        keep = np.zeros_like(flags)
+        keep[:int(np.argmax(~flags)) if not flags.all() else len(flags)] = True
+        keep[len(flags) - int(np.argmax(~flags[::-1])):] = True
+        return keep & flags
+
+    rows = from_edges(at_floor.mean(axis=1) >= FRAME_SHARE)
+    cols = from_edges(at_floor.mean(axis=0) >= FRAME_SHARE)
+    return rows[:, None] | cols[None, :]
 
 
 def _runs(values: np.ndarray) -> list[tuple[int, int]]:
@@ -629,7 +652,8 @@ def close_notches(labels: np.ndarray, radius_px: float, keep_free: np.ndarray | 
 MIN_LUNG_AREA_FRACTION = 0.02  # each lung field covers at least this share of a PA chest image
 MIN_LUNG_CONTRAST = 0.08  # lungs are darker than their surroundings by this share of the range
 MAX_HEIGHT_RATIO = 2.0  # the two lung fields' heights differ by less than this factor
-MAX_APEX_OFFSET = 0.4  # their tops lie closer than this share of the taller one's height (apices side by side)
+MAX_APEX_OFFSET = 0.3  # their tops lie closer than this share of the taller one's height (apices side by side;
+#   PA apices 0-0.16 apart on 70 simulated and perturbed images and a real CR, laterals given as the PA 0.36-0.68)
 
 
 def lung_contrast(image: np.ndarray, lungs: np.ndarray, ring_px: int) -> float:
@@ -689,7 +713,7 @@ def segment_lung_fields(radiograph: Radiograph, params: LungFieldParameters | No
     if params.presmooth_mm > 0:
         image = ndimage.gaussian_filter(image, params.presmooth_mm / spacing)
     report(0.1, "mean threshold and seeds")
-    threshold = mean_threshold(image)
+    threshold = mean_threshold(image, uniform_frame(radiograph.pixels))
     seeds = seeds_on_middle_rows(image, threshold, params, rbar_px)
     report(0.25, "lowering the threshold")
     lowered, edges, cut_off = lowered_threshold_and_edges(image, threshold, seeds, params.threshold_step)
