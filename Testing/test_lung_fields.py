@@ -529,7 +529,8 @@ def test_fill_holes_fills_each_lung_and_keeps_the_rest():
 
 def test_a_lateral_image_given_as_the_pa_is_refused():
     """In a lateral view the spaces behind the sternum and behind the heart look like two dark lungs, but their tops
-    lie 68 % of the taller one's height apart (PA apices: 0-16 % on 70 simulated and perturbed images and a real CR)."""
+    lie 39 % of the taller one's height apart here (68 % with the exactly black air counted in the mean threshold;
+    PA apices: 0-16 % on 70 simulated and perturbed images and a real CR)."""
     sample = Path(__file__).resolve().parents[1] / "Resources" / "SampleData" / "XrayRibLungRecon-Lateral.nrrd"
     from XrayRibLungReconLib.radiograph import load_radiograph
 
