@@ -221,6 +221,20 @@ def propose_lateral_points_or_ladder(lateral: np.ndarray, spacing_mm: float, pa_
     return propose_lateral_points(lateral, spacing_mm, None, chest_size)
 
 
+def propose_lateral_points_from_pa(lateral: np.ndarray, frame, measurements=None, lung_mask_pa=None,
+                                   warn=None) -> dict[str, tuple[float, float]]:
+    """``propose_lateral_points_or_ladder`` with what the PA view knows: each rib's posterior row
+    (``ribs.RibMeasurements.posterior_rows``, PA px) at its height on the lateral image
+    (``ImageFrame.lateral_rows_of_pa_rows``), and the chest's size from the PA lung fields (``chest_size``)."""
+    from .chest_size import chest_scale
+
+    rows = None if measurements is None else {
+        name: float(frame.lateral_rows_of_pa_rows(row)) for name, row in measurements.posterior_rows().items()}
+    size = 1.0 if lung_mask_pa is None or not np.any(lung_mask_pa) else chest_scale(lung_mask_pa,
+                                                                                    frame.spacing_mm).size
+    return propose_lateral_points_or_ladder(lateral, frame.spacing_mm, rows, warn=warn, chest_size=size)
+
+
 def propose_lateral_points(lateral: np.ndarray, spacing_mm: float, pa_rib_rows: dict | None = None,
                            chest_size: float = 1.0) -> dict[str, tuple[float, float]]:
     """Proposed border points of the lateral image: ``{'P3': (row, col), ..., 'A1': ...}`` (px).

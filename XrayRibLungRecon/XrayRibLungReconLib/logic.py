@@ -332,18 +332,13 @@ class XrayRibLungReconLogic(ScriptedLoadableModuleLogic):
         """Rear (``P<n>``) and front (``A<n>``) border points proposed from the lateral image as a
         fiducial node the user corrects. With the PA lung fields (``lungSegmentationNode`` on ``paNode``) the
         proposal's lengths follow the chest's size (``chest_size``). Returns ``(pointsNode, points)``."""
-        from .chest_size import chest_scale
-        from .lateral_border_points import propose_lateral_points_or_ladder
+        from .lateral_border_points import propose_lateral_points_from_pa
 
         frame = self._frameOf(lateralNode, LATERAL)
         lateral = mrml.radiographFromVolumeNode(lateralNode, LATERAL)
-        rows = None if ribMeasurements is None else {
-            name: float(frame.lateral_rows_of_pa_rows(row)) for name, row in ribMeasurements.posterior_rows().items()}
         lungs = self._lungMask(lungSegmentationNode, paNode) if paNode is not None else None
-        size = chest_scale(lungs, frame.spacing_mm).size if lungs is not None and lungs.any() else 1.0
-        points = propose_lateral_points_or_ladder(lateral.pixels, frame.spacing_mm, rows,
-                                                  warn=lambda message: self._log(message, logging.WARNING),
-                                                  chest_size=size)
+        points = propose_lateral_points_from_pa(lateral.pixels, frame, ribMeasurements, lungs,
+                                                warn=lambda message: self._log(message, logging.WARNING))
         pointsNode = mrml.pointsToMarkupsNode(points, frame, LATERAL, lateralNode.GetScene(), "Lateral points",
                                               pointsNode)
         return pointsNode, points

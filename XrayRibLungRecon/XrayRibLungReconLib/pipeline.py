@@ -231,14 +231,11 @@ def stage_lateral_borders(result: Reconstruction, inputs: ReconstructionInputs, 
         result.lateral_points = points_on_frame(inputs.lateral_points, original_lateral, result.frame, LATERAL)
         result.sources["lateral points"] = GIVEN
     else:
-        from .chest_size import chest_scale
-        from .lateral_border_points import propose_lateral_points_or_ladder
+        from .lateral_border_points import propose_lateral_points_from_pa
 
-        rows = {name: float(result.frame.lateral_rows_of_pa_rows(row))
-                for name, row in result.measurements.posterior_rows().items()}
-        size = chest_scale(result.lung_mask, result.frame.spacing_mm).size
-        result.lateral_points = propose_lateral_points_or_ladder(result.lateral.pixels, result.frame.spacing_mm, rows,
-                                                                 warn=result.warnings.append, chest_size=size)
+        result.lateral_points = propose_lateral_points_from_pa(result.lateral.pixels, result.frame,
+                                                               result.measurements, result.lung_mask,
+                                                               warn=result.warnings.append)
         result.sources["lateral points"] = AUTOMATIC
     result.borders = lateral_borders(result.lateral_points, result.frame.lateral_shape)
 
