@@ -200,10 +200,13 @@ def uniform_frame(pixels: np.ndarray) -> np.ndarray:
     at_floor = np.asarray(pixels) == np.min(pixels)
 
     def from_edges(flags):
+        """The runs of True at either end of ``flags``."""
+        if flags.all():
+            return flags.copy()
         keep = np.zeros_like(flags)
-        keep[:int(np.argmax(~flags)) if not flags.all() else len(flags)] = True
+        keep[:int(np.argmax(~flags))] = True
         keep[len(flags) - int(np.argmax(~flags[::-1])):] = True
-        return keep & flags
+        return keep
 
     rows = from_edges(at_floor.mean(axis=1) >= FRAME_SHARE)
     cols = from_edges(at_floor.mean(axis=0) >= FRAME_SHARE)
@@ -601,8 +604,7 @@ def stopped_at_border(profiles: np.ndarray, points: np.ndarray, shape, border_px
     rows, cols = points[..., 0], points[..., 1]
     near = ((rows < border_px) | (cols < border_px) | (rows > shape[0] - 1 - border_px)
             | (cols > shape[1] - 1 - border_px))
-    out = profiles.copy()
-    index = np.arange(profiles.shape[1])[None, :].repeat(len(profiles), axis=0)
+    index = np.arange(profiles.shape[1])[None, :]
     outward = np.where(near & (index >= centre), index, profiles.shape[1])
     first_out = np.minimum.accumulate(outward, axis=1)  # the first near sample at or before each, outward
     inward = np.where(near & (index <= centre), index, -1)
@@ -610,7 +612,7 @@ def stopped_at_border(profiles: np.ndarray, points: np.ndarray, shape, border_px
     hold_out = np.maximum(first_out - 1, centre)
     hold_in = np.minimum(first_in + 1, centre)
     taken = np.where(index > hold_out, hold_out, np.where(index < hold_in, hold_in, index))
-    return np.take_along_axis(out, taken, axis=1)
+    return np.take_along_axis(profiles, taken, axis=1)
 
 
 def fill_holes(labels: np.ndarray) -> np.ndarray:
