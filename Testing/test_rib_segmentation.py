@@ -594,15 +594,19 @@ def test_a_path_off_its_numbered_band_is_refitted_through_it(phantom):
     band = (float(rows[np.argmin(np.abs(cols - (MIDLINE + 39)))]), MIDLINE + 39)  # half way out
     tolerance = options.band_override_mm / SPACING
 
+    def traced(c, j):
+        return _trace(c.problem, c.nxt, c.nxt_phase, j)
+
     def offset(c, j):
-        return _band_row_offset_px(_trace(c.problem, c.nxt, c.nxt_phase, j), band, MIDLINE, 1)
+        return _band_row_offset_px(traced(c, j), band, MIDLINE, 1)
 
     assert abs(offset(candidate, wrong)) > tolerance  # the premise: this path is on rib 3's band
-    fixed, j = _trust_band(candidate, wrong, features, SPACING, MIDLINE, band, options)
+    fixed, j = _trust_band(candidate, wrong, traced(candidate, wrong), features, SPACING, MIDLINE, band, options)
     assert abs(offset(fixed, j)) <= 2.0 / SPACING
     right = int(np.argmax(candidate.start_value))
     assert abs(offset(candidate, right)) <= tolerance
-    assert _trust_band(candidate, right, features, SPACING, MIDLINE, band, options) == (candidate, right)
+    assert _trust_band(candidate, right, traced(candidate, right), features, SPACING, MIDLINE, band,
+                       options) == (candidate, right)
 
 
 def test_faint_posterior_bands_are_numbered_too():

@@ -559,7 +559,7 @@ def _band_row_offset_px(path: RibPath, band_point, midline: float, sign: int) ->
     return float(np.interp(wanted, reach, rows)) - float(band_point[0])
 
 
-def _trust_band(candidate: _RibCandidate, start_j: int, features, spacing_mm, midline, band_point,
+def _trust_band(candidate: _RibCandidate, start_j: int, path: RibPath, features, spacing_mm, midline, band_point,
                 options, others=()) -> tuple[_RibCandidate, int]:
     """The joint fit's choice for one rib, unless its posterior part misses the rib's numbered band
     (``posterior_band_seeds``) by more than ``band_override_mm``: then the best path through both the seed and
@@ -568,9 +568,9 @@ def _trust_band(candidate: _RibCandidate, start_j: int, features, spacing_mm, mi
     at rib 3's posterior part, ``APEX_RIB``; the seeds' labels are the user's). The bands are numbered from the
     lung apex on a column where the posterior ribs are clear of each other; the joint fit compares paths whose
     medial ends, near the spine, are the least certain part, and one wrong neighbour there pushed a run of ribs
-    a level down (reference CT, right side at +5..+8 deg rotation: ribs 5-7 one band too low)."""
+    a level down (reference CT, right side at +5..+8 deg rotation: ribs 5-7 one band too low). ``path``: the
+    candidate's path from ``start_j`` (``_trace``)."""
     sign = candidate.problem.side_sign
-    path = _trace(candidate.problem, candidate.nxt, candidate.nxt_phase, start_j)
     offset = _band_row_offset_px(path, band_point, midline, sign)
     if offset is None or abs(offset) * spacing_mm <= options.band_override_mm:
         return candidate, start_j
@@ -1126,9 +1126,12 @@ def track_side(features, spacing_mm, seeds: dict, midline: float, options, lung_
             for i, key in enumerate(keys):
                 if key in bands:
                     others = traced[:i] + traced[i + 1:]
-                    candidates[i], chosen[i] = _trust_band(candidates[i], chosen[i], features, spacing_mm, midline,
-                                                           bands[key], options, others)
-                    traced[i] = _trace(candidates[i].problem, candidates[i].nxt, candidates[i].nxt_phase, chosen[i])
+                    picked = _trust_band(candidates[i], chosen[i], traced[i], features, spacing_mm, midline,
+                                         bands[key], options, others)
+                    if picked[0] is not candidates[i] or picked[1] != chosen[i]:
+                        candidates[i], chosen[i] = picked
+                        traced[i] = _trace(candidates[i].problem, candidates[i].nxt, candidates[i].nxt_phase,
+                                           chosen[i])
     else:
         candidates = [_seed_candidate(features, spacing_mm, key, seeds[key], midline, lung_mask, options,
                                       bands.get(key)) for key in keys]
