@@ -63,7 +63,7 @@ def test_every_stage_is_kept_and_refinement_does_not_hurt():
     assert dice["closed"] >= dice["refined"] - 0.002  # these ellipses have no notch to close
     assert np.array_equal(result.stages["closed"], result.mask)
     unclosed = lf.segment_lung_fields(radiograph, lf.LungFieldParameters(notch_closing_mm=0, apex_convex_mm=0,
-                                                                         costophrenic_recess_mm=0))
+                                                                         costophrenic_recess_mm=0, apex_symmetry_mm=0))
     assert "closed" not in unclosed.stages and np.array_equal(unclosed.stages["mediastinum"], unclosed.mask)
     no_prior = lf.segment_lung_fields(radiograph, lf.LungFieldParameters(right_mediastinum_mm=0, left_mediastinum_mm=0))
     assert "mediastinum" not in no_prior.stages and "closed" in no_prior.stages
@@ -131,10 +131,63 @@ def test_convex_apices_fill_the_dent_of_a_rib_in_the_apex_only():
     assert np.array_equal(convex_apices(labels, 0.0), labels)
 
 
+def lungs_beside_a_spine(tilt_deg=0.0, size=240):
+    """Labels of two mirror-image elliptic lung fields either side of a spine (bright band), and the image; the
+    whole phantom turned by ``tilt_deg`` in the image plane (apices 40 px below the top)."""
+    rows, cols = np.mgrid[0:size, 0:size].astype(float)
+    turn = np.deg2rad(tilt_deg)
+    r = (rows - 120) * np.cos(turn) + (cols - 120) * np.sin(turn) + 120
+    c = -(rows - 120) * np.sin(turn) + (cols - 120) * np.cos(turn) + 120
+    right = ((r - 120) / 80.0) ** 2 + ((c - 70) / 35.0) ** 2 <= 1
+    left = ((r - 120) / 80.0) ** 2 + ((c - 170) / 35.0) ** 2 <= 1
+    labels = np.zeros((size, size), np.uint8)
+    labels[right], labels[left] = lf.RIGHT, lf.LEFT
+    image = np.full((size, size), 0.6, np.float32)
+    image[labels > 0] = 0.25
+    image[np.abs(c - 120) <= 12] = 0.85
+    return labels, image, r
+
+
+def test_symmetric_apices_complete_a_lost_apex_from_the_other_side():
+    from XrayRibLungReconLib.lung_field_priors import symmetric_apices
+
+    labels, image, _ = lungs_beside_a_spine()
+    lost = (labels == lf.LEFT) & (np.arange(240)[:, None] < 85)  # the top 45 px of the left field (the clavicle)
+    cut = np.where(lost, 0, labels).astype(np.uint8)
+    out, warning = symmetric_apices(image, cut, 1.0, 25.0)
+    assert warning is not None and "left lung field's top lay 45 mm lower" in warning
+    assert scores.dice(out == lf.LEFT, labels == lf.LEFT) > 0.97  # the mirror of the right apex is the left's
+    assert (out[cut > 0] == cut[cut > 0]).all() and np.array_equal(out == lf.RIGHT, cut == lf.RIGHT)
+    # within the margin (a real asymmetry: the reference CT's apices lie 15 mm apart) nothing changes
+    slight = np.where((labels == lf.LEFT) & (np.arange(240)[:, None] < 60), 0, labels).astype(np.uint8)
+    kept, none = symmetric_apices(image, slight, 1.0, 25.0)
+    assert none is None and np.array_equal(kept, slight)
+    assert symmetric_apices(image, cut, 1.0, 0.0)[1] is None
+    # two regions as far apart as a lateral image's are left for check_plausible to refuse
+    far = np.where((labels == lf.LEFT) & (np.arange(240)[:, None] < 110), 0, labels).astype(np.uint8)
+    assert symmetric_apices(image, far, 1.0, 25.0, max_share=0.3)[1] is None
+
+
+@pytest.mark.parametrize("tilt", [-12.0, 12.0])
+def test_symmetric_apices_take_heights_along_the_spine(tilt):
+    """A chest tilted 12 deg in the image has its apices 21 px apart in rows, level along the spine: no completion;
+    one cut 45 px down the spine is completed along it."""
+    from XrayRibLungReconLib.lung_field_priors import symmetric_apices
+
+    labels, image, along = lungs_beside_a_spine(tilt)
+    tops = [np.flatnonzero((labels == v).any(axis=1))[0] for v in (lf.LEFT, lf.RIGHT)]
+    assert abs(tops[0] - tops[1]) > 18
+    assert symmetric_apices(image, labels, 1.0, 10.0)[1] is None
+    cut = np.where((labels == lf.LEFT) & (along < 85), 0, labels).astype(np.uint8)
+    out, warning = symmetric_apices(image, cut, 1.0, 25.0)
+    assert warning is not None and scores.dice(out == lf.LEFT, labels == lf.LEFT) > 0.95
+
+
 @pytest.mark.parametrize("name, value", [("notch_closing_mm", -1.0), ("right_mediastinum_mm", -5.0),
                                          ("left_mediastinum_mm", float("nan")), ("mediastinum_extent", 1.5),
                                          ("mediastinum_evidence", -0.1), ("apex_convex_mm", -2.0),
                                          ("costophrenic_recess_mm", -1.0), ("left_mediastinum_evidence", 1.2),
+                                         ("apex_symmetry_mm", -1.0),
                                          ("apex_extent", -0.1)])
 def test_bad_lengths_and_shares_are_refused(name, value):
     with pytest.raises(XrayReconError, match=name):
@@ -440,6 +493,12 @@ def test_an_image_without_spacing_is_scaled_from_its_height(tmp_path):
     assert scores.dice(result.mask, left | right) > 0.93
     assert "image height" in result.rbar_source
     assert result.rbar_px == pytest.approx(png.shape[0] / lf.RIB_SPACINGS_PER_IMAGE_HEIGHT, rel=0.02)
+    # an export's black band below the image is no part of the chest's height (a real CXR padded so: bob.med.tb)
+    padded = np.pad(np.asarray(Image.open(tmp_path / "pa.png")), ((0, 200), (0, 0)))
+    Image.fromarray(padded).save(tmp_path / "padded.png")
+    banded = lf.segment_lung_fields(load_radiograph(tmp_path / "padded.png", PA))
+    assert banded.rbar_px == pytest.approx(result.rbar_px, rel=0.01)
+    assert scores.dice(banded.mask[:png.shape[0]], result.mask) > 0.99 and not banded.mask[png.shape[0]:].any()
 
 
 SAMPLE = Path(__file__).resolve().parents[1] / "Resources" / "SampleData"

@@ -12,6 +12,12 @@ off, as one run from the medial border: the superior vena cava is a soft-tissue 
 the image is only slightly brighter than lung, so the profiles' first rise often lies past it, next
 to the spine. On the left the aortic knob is a dense silhouette, so a stronger evidence share can be asked there.
 
+The symmetric apex prior: the two apices lie at about the same height along the spine (on the reference CT
+15 mm apart). Where one lung field's top lies more than ``apex_symmetry_mm`` further down the spine than the other's,
+its apex was lost under the clavicle and the first rib (on a processed digital radiograph they can make the apex
+brighter than the neck above it, so no threshold finds it): ``symmetric_apices`` completes it by the other field's
+apex reflected about the spine's centre line, joined to the field by a convex hull.
+
 The costophrenic recess prior: the lateral costophrenic sulcus is a narrow, deep wedge of lung between the
 chest wall and the diaphragm. The profiles, placed on normals of a smooth outline, cut it off where it narrows,
 and the lung field ends a few centimetres above its tip. ``costophrenic_recesses`` follows the dark valley down
@@ -177,6 +183,69 @@ def superior_mediastinum_prior(image: np.ndarray, labels: np.ndarray, spacing_mm
             out[row, cols[medial_shoulder(smooth[row, cols], near[row, cols], level, value == RIGHT)]] = 0
     return out
 
+
+
+APEX_JOIN_MM = 30.0  # the reflected apex is joined to the field over this far below the field's own top
+
+
+def _axis(line, labels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A point (row, col) on the spine's centre line and its unit direction (down the image); without a line the
+    vertical half-way between the two fields."""
+    if line is not None:
+        slope, intercept = line
+        return np.array([0.0, intercept]), np.array([1.0, slope]) / np.hypot(1.0, slope)
+    cols = {value: np.flatnonzero((labels == value).any(axis=0)) for value in (LEFT, RIGHT)}
+    return np.array([0.0, 0.5 * (cols[RIGHT].max() + cols[LEFT].min())]), np.array([1.0, 0.0])
+
+
+def symmetric_apices(image: np.ndarray, labels: np.ndarray, spacing_mm: float, max_offset_mm: float,
+                     max_share: float = 1.0) -> tuple[np.ndarray, str | None]:
+    """Lung fields with a lost apex completed from the other side (see the module docstring), and a warning
+    saying so (None when nothing was done).
+
+    Heights are taken along the spine's centre line (``spine_centre_line``, so a tilted image is not taken for
+    a lost apex); the higher field's pixels down to ``APEX_JOIN_MM`` below the lower field's top are reflected
+    about the line, and the convex hull of them and the lower field's pixels above that height is added to the
+    lower field (background pixels, no further from the line than the lower field reaches above that height: the
+    other lung may be the wider one). ``max_offset_mm`` <= 0 changes nothing, and so does an offset of more than
+    ``max_share`` of the taller field's height: two regions that far apart are no pair of lungs
+    (``lung_fields.check_plausible`` refuses them, a lateral image given as the PA).
+    """
+    if max_offset_mm <= 0 or shared_rows(labels) is None:
+        return labels.copy(), None
+    origin, along = _axis(spine_centre_line(image, labels, spacing_mm), labels)
+    normal = np.array([-along[1], along[0]])
+    points = {value: np.argwhere(labels == value).astype(float) for value in (LEFT, RIGHT)}
+    height = {value: (p - origin) @ along for value, p in points.items()}
+    top = {value: float(h.min()) for value, h in height.items()}
+    high, low = (LEFT, RIGHT) if top[LEFT] < top[RIGHT] else (RIGHT, LEFT)
+    offset_mm = (top[low] - top[high]) * spacing_mm
+    taller = max(float(h.max() - h.min()) for h in height.values())
+    if offset_mm <= max_offset_mm or top[low] - top[high] > max_share * taller:
+        return labels.copy(), None
+    stop = top[low] + APEX_JOIN_MM / spacing_mm
+    cap = points[high][height[high] <= stop]
+    reflected = cap - 2.0 * ((cap - origin) @ normal)[:, None] * normal[None, :]
+    own = points[low][height[low] <= stop]
+    from scipy.spatial import ConvexHull, QhullError
+    from skimage.draw import polygon
+
+    corners = np.vstack([reflected, own])
+    try:
+        hull = corners[ConvexHull(corners).vertices]
+    except QhullError:
+        return labels.copy(), None
+    rows, cols = polygon(hull[:, 0], hull[:, 1], labels.shape)
+    pixels = np.column_stack([rows, cols]).astype(float)
+    side_sign = np.sign(np.median((own - origin) @ normal))  # the lower field's side of the line
+    reach = float(np.max(side_sign * ((own - origin) @ normal)))  # its own lateral-most point there
+    out = labels.copy()
+    free = (out[rows, cols] == 0) & (side_sign * ((pixels - origin) @ normal) <= reach)
+    out[rows[free], cols[free]] = low
+    side = "left" if low == LEFT else "right"
+    return out, (f"the {side} lung field's top lay {offset_mm:.0f} mm lower along the spine than the other's: its "
+                 f"apex was taken as the other's mirrored (the clavicle and the first rib hide it; "
+                 f"{free.sum() * spacing_mm ** 2 / 100:.0f} cm2 added, check it)")
 
 RECESS_SIGMA_MM = 1.0  # smoothing of the image the recess is followed on (noise, not the valley's width)
 RECESS_STEP_MM = 2.0  # from one row to the next, the valley's centre moves at most this far sideways

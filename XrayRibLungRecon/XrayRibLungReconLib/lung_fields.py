@@ -105,10 +105,16 @@ class LungFieldParameters:
     # take the PA field's rays below the dome as lung, so the sulcus pixels grew the lung behind and in front of the
     # dome: with nothing clicked, Dice 0.801 -> 0.792 at 1 mm, 0.780 -> 0.683 with display gamma 2 (right lung +9 %)
     costophrenic_recess_mm: float = 0.0
+    # beyond: a lung field whose top lies more than this (mm, along the spine) below the other's gets the other's apex
+    # mirrored (0 = off; lung_field_priors.symmetric_apices): on a real DX radiograph the clavicle and the first rib
+    # hid one apex (medcv's chest.dcm, benchmark_real_fields.py). The reference CT's apices lie 15 mm apart, its
+    # simulations' fields 13-20 mm: none is touched
+    apex_symmetry_mm: float = 25.0
 
     def __post_init__(self):
         lengths = {"notch_closing_mm": self.notch_closing_mm, "right_mediastinum_mm": self.right_mediastinum_mm,
                    "left_mediastinum_mm": self.left_mediastinum_mm, "apex_convex_mm": self.apex_convex_mm,
+                   "apex_symmetry_mm": self.apex_symmetry_mm,
                    "costophrenic_recess_mm": self.costophrenic_recess_mm, "border_margin_mm": self.border_margin_mm}
         for name, value in lengths.items():
             if not np.isfinite(value) or value < 0:
@@ -778,14 +784,19 @@ def segment_lung_fields(radiograph: Radiograph, params: LungFieldParameters | No
         contours = {side: trace_contour(final == value, vertex_px) for side, value in (("left", LEFT),
                                                                                        ("right", RIGHT))}
         stages["mediastinum"] = final > 0
-    if params.notch_closing_mm > 0 or params.apex_convex_mm > 0 or params.costophrenic_recess_mm > 0:
-        from .lung_field_priors import convex_apices, costophrenic_recesses
+    prior_warnings = []
+    if (params.notch_closing_mm > 0 or params.apex_convex_mm > 0 or params.costophrenic_recess_mm > 0
+            or params.apex_symmetry_mm > 0):
+        from .lung_field_priors import convex_apices, costophrenic_recesses, symmetric_apices
 
         report(0.95, "following the costophrenic recesses, closing notches of the lung outlines")
         final = costophrenic_recesses(unsmoothed, final, spacing, params.costophrenic_recess_mm)
         if params.notch_closing_mm > 0:
             final = close_notches(final, params.notch_closing_mm / spacing, taken_off)
         final = convex_apices(final, params.apex_convex_mm / spacing)
+        final, completed = symmetric_apices(unsmoothed, final, spacing, params.apex_symmetry_mm, MAX_APEX_OFFSET)
+        if completed:
+            prior_warnings.append(completed)
         contours = {side: trace_contour(final == value, vertex_px) for side, value in (("left", LEFT),
                                                                                        ("right", RIGHT))}
         stages["closed"] = final > 0
@@ -800,7 +811,7 @@ def segment_lung_fields(radiograph: Radiograph, params: LungFieldParameters | No
     report(1.0, "lung fields done")
     return LungFieldResult(final, contours, stages, rbar_px, rbar_source,
                            {"mean": threshold, "lowered": lowered}, seeds,
-                           list(radiograph.warnings) + ([cut_off] if cut_off else []))
+                           list(radiograph.warnings) + ([cut_off] if cut_off else []) + prior_warnings)
 
 
 def _spacing_guessed(radiograph: Radiograph) -> bool:
@@ -810,10 +821,12 @@ def _spacing_guessed(radiograph: Radiograph) -> bool:
 def _with_spacing_from_height(radiograph: Radiograph, params: LungFieldParameters, progress) -> LungFieldResult:
     """An image without pixel spacing (PNG/JPEG): take the spacing that makes it
     ``RIB_SPACINGS_PER_IMAGE_HEIGHT`` typical rib spacings high, so that every length in mm
-    means what it says, then map the result back to the image's pixels."""
+    means what it says, then map the result back to the image's pixels. The height is the image's
+    without a ``uniform_frame`` (an export's padding is no part of the chest)."""
     from dataclasses import replace
 
-    estimated = RIB_SPACINGS_PER_IMAGE_HEIGHT * TYPICAL_RIB_SPACING_MM / radiograph.shape[0]
+    content_rows = int((~uniform_frame(radiograph.pixels)).any(axis=1).sum()) or radiograph.shape[0]
+    estimated = RIB_SPACINGS_PER_IMAGE_HEIGHT * TYPICAL_RIB_SPACING_MM / content_rows
     warnings = [w for w in radiograph.warnings if "no pixel spacing" not in w]
     scaled = replace(radiograph, spacing_mm=(estimated, estimated), warnings=warnings)
     result = segment_lung_fields(scaled, params, progress)
