@@ -261,3 +261,15 @@ def test_validate_scores_every_stage_against_the_ct(reference_ct, tmp_path, caps
     report = (tmp_path / "report.html").read_text()
     assert "Scores against the CT" in report and report.count("<svg") >= 4
     assert "rib cage (3D): mean_surface_distance_mm" in capsys.readouterr().out
+
+
+def test_an_implausible_lung_volume_names_the_spacing():
+    """A JPEG pair without spacing is taken at 1 mm (geometry.md): 1024 px tall, its lungs came out at 52 and 59 L."""
+    from XrayRibLungReconLib.pipeline import lung_volume_warning
+
+    assert lung_volume_warning({"left": 1740.0, "right": 1953.0}) is None
+    assert lung_volume_warning({"left": 250.0, "right": 300.0}) is None  # a small child
+    big = lung_volume_warning({"left": 52055.0, "right": 58562.0})
+    assert big and "110.6 L" in big and "--spacing" in big and "3 x an adult's" in big
+    small = lung_volume_warning({"left": 60.0, "right": 70.0})
+    assert small and "0.1 L" in small and "0.32 x" in small

@@ -459,3 +459,16 @@ def test_load_with_unknown_view(tmp_path):
     Image.fromarray(random_image(36, high=256, dtype=np.uint8)).save(tmp_path / "pa.png")
     with pytest.raises(InputImageError, match="unknown view"):
         load_radiograph(tmp_path / "pa.png", "oblique")
+
+
+def test_spacing_from_height_leaves_out_a_letterbox_only():
+    """Bands above and below only are an export's letterbox (not the chest's height); a frame all round is a border
+    drawn over the image or a collimator's edge (the detector's height stays)."""
+    from XrayRibLungReconLib.radiograph import CHEST_IMAGE_HEIGHT_MM, spacing_from_height
+
+    image = np.random.default_rng(5).uniform(10, 200, (300, 250))
+    assert spacing_from_height(image) == pytest.approx(CHEST_IMAGE_HEIGHT_MM / 300)
+    letterbox = np.pad(image, ((40, 60), (0, 0)))
+    assert spacing_from_height(letterbox) == pytest.approx(CHEST_IMAGE_HEIGHT_MM / 300)
+    framed = np.pad(image, 20)
+    assert spacing_from_height(framed) == pytest.approx(CHEST_IMAGE_HEIGHT_MM / 340)

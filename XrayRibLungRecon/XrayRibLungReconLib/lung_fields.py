@@ -37,7 +37,7 @@ from scipy import ndimage
 
 from .errors import InputImageError, MaskError, ViewError
 from .geometry import ImageFrame
-from .radiograph import PA, Radiograph
+from .radiograph import PA, Radiograph, spacing_from_height, uniform_frame
 
 TYPICAL_RIB_SPACING_MM = 23.0  # vertical distance between the lateral arcs of consecutive adult ribs
 RIB_SPACINGS_PER_IMAGE_HEIGHT = 16.0  # a PA chest image is about 16 rib spacings high
@@ -194,29 +194,6 @@ def mean_threshold(image: np.ndarray, frame: np.ndarray | None = None) -> float:
     if frame is None or not frame.any() or frame.all():
         return float(image.mean())
     return float(image[~frame].mean())
-
-
-FRAME_SHARE = 0.995  # a padding row or column has this share of its pixels exactly at the image's darkest value
-
-
-def uniform_frame(pixels: np.ndarray) -> np.ndarray:
-    """Bool mask of the rows and columns along the image's edges that are (``FRAME_SHARE``) exactly at its darkest
-    value: padding added by an export. A 60 px black frame on a 360 px simulation drew the mean below the lungs and
-    both seeds into the frame; outside air in a radiograph is noisy, never a whole uniform row."""
-    at_floor = np.asarray(pixels) == np.min(pixels)
-
-    def from_edges(flags):
-        """The runs of True at either end of ``flags``."""
-        if flags.all():
-            return flags.copy()
-        keep = np.zeros_like(flags)
-        keep[:int(np.argmax(~flags))] = True
-        keep[len(flags) - int(np.argmax(~flags[::-1])):] = True
-        return keep
-
-    rows = from_edges(at_floor.mean(axis=1) >= FRAME_SHARE)
-    cols = from_edges(at_floor.mean(axis=0) >= FRAME_SHARE)
-    return rows[:, None] | cols[None, :]
 
 
 def _runs(values: np.ndarray) -> list[tuple[int, int]]:
@@ -821,12 +798,11 @@ def _spacing_guessed(radiograph: Radiograph) -> bool:
 def _with_spacing_from_height(radiograph: Radiograph, params: LungFieldParameters, progress) -> LungFieldResult:
     """An image without pixel spacing (PNG/JPEG): take the spacing that makes it
     ``RIB_SPACINGS_PER_IMAGE_HEIGHT`` typical rib spacings high, so that every length in mm
-    means what it says, then map the result back to the image's pixels. The height is the image's
-    without a ``uniform_frame`` (an export's padding is no part of the chest)."""
+    means what it says (``radiograph.spacing_from_height``, as the loader guessed it), then map the result back to
+    the image's pixels."""
     from dataclasses import replace
 
-    content_rows = int((~uniform_frame(radiograph.pixels)).any(axis=1).sum()) or radiograph.shape[0]
-    estimated = RIB_SPACINGS_PER_IMAGE_HEIGHT * TYPICAL_RIB_SPACING_MM / content_rows
+    estimated = spacing_from_height(radiograph.pixels)
     warnings = [w for w in radiograph.warnings if "no pixel spacing" not in w]
     scaled = replace(radiograph, spacing_mm=(estimated, estimated), warnings=warnings)
     result = segment_lung_fields(scaled, params, progress)

@@ -277,6 +277,27 @@ def stage_lungs(result: Reconstruction, inputs: ReconstructionInputs, original_l
                                      lateral_image=result.lateral.pixels, options=options, progress=progress,
                                      lateral_lung_mask=result.lung_mask_lateral, rotation=result.rib_cage.rotation)
     result.warnings += list(result.lungs.warnings)
+    implausible = lung_volume_warning(result.lungs.volumes_ml)
+    if implausible:
+        result.warnings.append(implausible)
+
+
+PLAUSIBLE_LUNGS_ML = (300.0, 12000.0)  # both lungs, from a small child to a large adult at full inspiration
+TYPICAL_LUNGS_ML = 4000.0  # an adult's two lungs (the reference CT's: 3.7 L)
+
+
+def lung_volume_warning(volumes_ml: dict) -> str | None:
+    """A warning when both lungs together fall outside ``PLAUSIBLE_LUNGS_ML``: the pixel spacing is likely wrong
+    (a PNG or JPEG without one is taken at 1 mm, geometry.md: a 1024 px pair then reads as a chest a metre tall,
+    its lungs over 50 L each)."""
+    total = float(sum(volumes_ml.values()))
+    low, high = PLAUSIBLE_LUNGS_ML
+    if low <= total <= high:
+        return None
+    scale = (total / TYPICAL_LUNGS_ML) ** (1.0 / 3.0)
+    return (f"the lungs total {total / 1000:.1f} L, outside the plausible {low / 1000:g}-{high / 1000:g} L: the "
+            f"pixel spacing is likely wrong (lengths look about {scale:.2g} x an adult's); give the real one with "
+            "--spacing")
 
 
 def stage_volume(result: Reconstruction, progress):

@@ -26,7 +26,8 @@ PA = "PA"
 LATERAL = "lateral"
 VIEWS = (PA, LATERAL)
 MIN_SIZE_PX = 64
-DEFAULT_SPACING_MM = 1.0
+DEFAULT_SPACING_MM = 1.0  # an image without spacing gets this, with a warning (geometry.md)
+CHEST_IMAGE_HEIGHT_MM = 16 * 23.0  # a chest radiograph is about 16 adult rib spacings (23 mm) high (35-43 cm detectors)
 
 RASTER_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
 DICOM_SUFFIXES = (".dcm", ".dicom", ".ima", "")
@@ -291,6 +292,41 @@ def _choose_spacing(override, file_spacing, view, path, warnings) -> tuple[float
         "(give the real spacing with --spacing for correct sizes in mm)"
     )
     return (DEFAULT_SPACING_MM, DEFAULT_SPACING_MM)
+
+
+def spacing_from_height(pixels: np.ndarray) -> float:
+    """The pixel spacing (mm) that makes an image without one ``CHEST_IMAGE_HEIGHT_MM`` high: the scale the lung
+    fields are segmented at when no spacing is known. Uniform bands only above and below the image
+    (``uniform_frame``: an export letterboxed to its aspect ratio, as bob.med.tb's padded CXR) are not counted; a
+    frame on all four sides is (a border drawn over the image or a collimator's edge: the detector's height stays)."""
+    frame = uniform_frame(pixels)
+    rows = np.shape(pixels)[0]
+    if frame.all(axis=0).any():  # whole edge columns too: a frame all round
+        return CHEST_IMAGE_HEIGHT_MM / rows
+    return CHEST_IMAGE_HEIGHT_MM / (int((~frame).any(axis=1).sum()) or rows)
+
+
+FRAME_SHARE = 0.995  # a padding row or column has this share of its pixels exactly at the image's darkest value
+
+
+def uniform_frame(pixels: np.ndarray) -> np.ndarray:
+    """Bool mask of the rows and columns along the image's edges that are (``FRAME_SHARE``) exactly at its darkest
+    value: padding added by an export. A 60 px black frame on a 360 px simulation drew the mean below the lungs and
+    both seeds into the frame; outside air in a radiograph is noisy, never a whole uniform row."""
+    at_floor = np.asarray(pixels) == np.min(pixels)
+
+    def from_edges(flags):
+        """The runs of True at either end of ``flags``."""
+        if flags.all():
+            return flags.copy()
+        keep = np.zeros_like(flags)
+        keep[:int(np.argmax(~flags))] = True
+        keep[len(flags) - int(np.argmax(~flags[::-1])):] = True
+        return keep
+
+    rows = from_edges(at_floor.mean(axis=1) >= FRAME_SHARE)
+    cols = from_edges(at_floor.mean(axis=0) >= FRAME_SHARE)
+    return rows[:, None] | cols[None, :]
 
 
 def _number_or_nan(text: str) -> float:
