@@ -1,11 +1,12 @@
 """The PA lung fields on real chest radiographs (see benchmarks/benchmark_real_fields.py for the data and figures).
 
 medcv's DX chest PA with its drawn lung mask, exported as public datasets store it (8-bit JPEG, 1024 px, no
-spacing), measured on 2026-12-14 with lung_fields.py of commit ca51522: accuracy 0.9394, Dice 0.9098, left lung
-0.8747, right lung 0.9358 (with the lung_fields changes in progress that day: 0.9452, 0.9217, 0.9042, 0.9358; the
-issue's real-image targets, accuracy >= 0.96 and Dice >= 0.92, are not met). The floors below are 2-4 points under
-the commit's figures: the paper's initial stage (0.885, 0.814, 0.773, 0.843), a lost lung or swapped sides fail them.
-bob.med.tb's CXR padded with a black band below vs plain: Dice 0.9721 on their common region (floor 0.95).
+spacing): accuracy 0.9452, Dice 0.9217, left lung 0.9042, right lung 0.9358 (0.9394 / 0.9098 / 0.8747 / 0.9358
+before the symmetric apex prior completed the left apex; the issue's real-image targets, accuracy >= 0.96 and
+Dice >= 0.92, are not both met). The floors below are 2-5 points under these figures (the left lung's fails the
+code without the apex prior): the paper's initial stage (0.885, 0.814, 0.773, 0.843), a lost lung or swapped sides
+fail them, a 15 px dilation of the fields passes.
+bob.med.tb's CXR padded with a black band below vs plain: Dice 0.9935 on their common region (floor 0.95).
 A failed download fails the tests with the fetch error.
 """
 
@@ -49,7 +50,7 @@ def test_medcv_fields_match_the_drawn_mask(medcv_1024):
     scores = lung_scores(labels, truth)
     assert scores["accuracy"] > 0.92, scores
     assert scores["dice"] > 0.88, scores
-    assert scores["left"] > 0.84, scores
+    assert scores["left"] > 0.88, scores  # 0.8747 before the symmetric apex prior
     assert scores["right"] > 0.89, scores
 
 
