@@ -32,6 +32,8 @@ from __future__ import annotations
 
 import numpy as np
 from scipy import ndimage
+from scipy.spatial import ConvexHull, QhullError
+from skimage.draw import polygon
 
 from .lung_fields import LEFT, RIGHT, lung_contrast
 
@@ -184,7 +186,6 @@ def superior_mediastinum_prior(image: np.ndarray, labels: np.ndarray, spacing_mm
     return out
 
 
-
 APEX_JOIN_MM = 30.0  # the reflected apex is joined to the field over this far below the field's own top
 
 
@@ -227,9 +228,6 @@ def symmetric_apices(image: np.ndarray, labels: np.ndarray, spacing_mm: float, m
     cap = points[high][height[high] <= stop]
     reflected = cap - 2.0 * ((cap - origin) @ normal)[:, None] * normal[None, :]
     own = points[low][height[low] <= stop]
-    from scipy.spatial import ConvexHull, QhullError
-    from skimage.draw import polygon
-
     corners = np.vstack([reflected, own])
     try:
         hull = corners[ConvexHull(corners).vertices]
@@ -246,6 +244,7 @@ def symmetric_apices(image: np.ndarray, labels: np.ndarray, spacing_mm: float, m
     return out, (f"the {side} lung field's top lay {offset_mm:.0f} mm lower along the spine than the other's: its "
                  f"apex was taken as the other's mirrored (the clavicle and the first rib hide it; "
                  f"{free.sum() * spacing_mm ** 2 / 100:.0f} cm2 added, check it)")
+
 
 RECESS_SIGMA_MM = 1.0  # smoothing of the image the recess is followed on (noise, not the valley's width)
 RECESS_STEP_MM = 2.0  # from one row to the next, the valley's centre moves at most this far sideways
