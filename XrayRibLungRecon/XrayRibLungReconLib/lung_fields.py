@@ -82,7 +82,10 @@ class LungFieldParameters:
     border_margin_mm: float = 12.0
     max_area_fraction: float = 0.7  # a "lung field" larger than this share of the image is refused
     working_spacing_mm: float | None = 1.0  # finer images are segmented at this spacing, then mapped back
-    notch_closing_mm: float = 15.0  # beyond: close notches narrower than twice this radius (0 = off)
+    notch_closing_mm: float = 15.0  # beyond: close notches narrower than twice this radius (0 = off). 30 mm: the
+    #   2D fields gained on 9 simulated settings (0.9786 / 0.9365 -> 0.9791 / 0.9385) and on medcv's real PA
+    #   (0.943 / 0.918 -> 0.948 / 0.926), but the 3D lungs with nothing clicked lost up to 0.03 Dice and one setting's
+    #   volume went from +11 to +20 % (the larger fields widen the support)
     # beyond: then the top of each lung field is made convex down to this depth (0 = off): the apex is a dome,
     # the first rib and the clavicle leave dents in it (lung_field_priors.convex_apices; 10-20 mm measured alike)
     apex_convex_mm: float = 15.0
