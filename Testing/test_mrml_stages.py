@@ -37,6 +37,25 @@ def test_lung_fields_become_two_segments(placed_pair):
     assert again is segmentation and segmentation.GetSegmentation().GetNumberOfSegments() == 2
 
 
+def test_lung_field_warnings_reach_the_log(placed_pair, monkeypatch):
+    """A warning of the lung-field stage (e.g. an apex completed from the other side) is logged for the user."""
+    from XrayRibLungReconLib import lung_fields
+
+    logic, pa, _, _ = placed_pair
+    segment = lung_fields.segment_lung_fields
+
+    def with_a_warning(*args, **kwargs):
+        result = segment(*args, **kwargs)
+        result.warnings.append("the left lung field's top lay 47 mm lower along the spine than the other's")
+        return result
+
+    monkeypatch.setattr(lung_fields, "segment_lung_fields", with_a_warning)
+    messages = []
+    logic.logCallback = messages.append
+    logic.segmentLungFields(pa)
+    assert any(m.startswith("Lung fields: the left lung field's top lay 47 mm") for m in messages), messages
+
+
 def test_rib_segments_are_measured_into_a_table(placed_pair):
     logic, pa, _, _ = placed_pair
     truth = load_rib_masks(SAMPLE / "truth" / "ribs", (475, 514))

@@ -257,6 +257,9 @@ class XrayRibLungReconLogic(ScriptedLoadableModuleLogic):
                 "vtkMRMLSegmentationNode", paNode.GetScene().GenerateUniqueName("Lung fields"))
         mrml.masksToSegmentationNode(masks, paNode, segmentationNode=segmentationNode, colors=LUNG_COLORS)
         self._log(f"Lung fields: rbar {result.rbar_source}")
+        for warning in result.warnings:  # the image's own were logged when it was loaded
+            if warning not in pa.warnings:
+                self._log(f"Lung fields: {warning}")
         return segmentationNode, result
 
     # --- stage 2: rib measurements ------------------------------------------------------
