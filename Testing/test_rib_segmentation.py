@@ -629,6 +629,22 @@ def test_faint_posterior_bands_are_numbered_too():
     assert abs(faint["L5"][0] - (apex + 5 + 2 * LEVEL_MM)) <= 2
 
 
+def test_one_outstanding_band_does_not_hide_the_others():
+    """The bands' noise share is taken of the second clearest band: on medcv's real DX radiograph one band on the
+    right was 4-7 times as prominent as those below it, and with the share of the clearest R5 and R6 were dropped."""
+    from XrayRibLungReconLib.rib_segmentation import LEVEL_MM, posterior_band_seeds
+
+    spacing, shape, midline = 1.0, (260, 200), 100.0
+    lung = lung_pair(half_height=110, half_width=40, offset=50, centre_row=130, shape=shape, midline=midline)
+    apex = int(np.nonzero(lung.any(axis=1))[0].min())
+    rows = np.arange(shape[0])[:, None]
+    detail = np.zeros(shape)
+    for k, value in enumerate((1.0, 6.0, 0.9, 1.1)):  # ribs 3-6: rib 4 outstanding (the share of it kept rib 4 only)
+        detail = detail + value * np.exp(-0.5 * ((rows - (apex + 5 + k * LEVEL_MM)) / 4.0) ** 2) * np.ones(shape)
+    seeds = posterior_band_seeds(detail, spacing, lung, midline, min_peak_share=0.2)
+    assert {"L3", "L4", "L5", "L6", "R3", "R4", "R5", "R6"} <= set(seeds)
+
+
 
 def test_a_small_chest_is_segmented_as_the_reference_one():
     """The sample PA shrunk to 0.75 of its size at the same spacing (a small patient): its ribs are 0.75 as far

@@ -1333,7 +1333,9 @@ def _lung_mask_of(pa: np.ndarray, spacing_mm: float) -> np.ndarray:
 def posterior_band_seeds(detail: np.ndarray, spacing_mm: float, lung: np.ndarray, midline: float,
                          min_peak_share: float = MIN_PEAK_SHARE) -> dict:
     """Numbered points on the posterior ribs' bands: ``{'L4': (row, col), ...}`` (see ``propose_rib_seeds``);
-    a band less prominent than ``min_peak_share`` of the clearest one on its column is taken for noise."""
+    a band less prominent than ``min_peak_share`` of the second clearest one on its column is taken for noise (on a
+    real DX radiograph, medcv's, one band on the right was 4-7 times as prominent as the bands below it and hid R5
+    and R6)."""
     from scipy import signal
 
     detail = ndimage.gaussian_filter(detail, 2.5 / spacing_mm)
@@ -1355,7 +1357,9 @@ def posterior_band_seeds(detail: np.ndarray, spacing_mm: float, lung: np.ndarray
         peaks, properties = signal.find_peaks(profile, distance=max(1, int(0.5 * level)), prominence=1e-6)
         if not peaks.size:
             continue
-        strong = properties["prominences"] >= min_peak_share * properties["prominences"].max()  # not noise
+        prominences = properties["prominences"]
+        clearest = np.sort(prominences)[-2] if prominences.size > 1 else prominences.max()  # one outlier aside
+        strong = prominences >= min_peak_share * clearest  # not noise
         best = {}
         for peak, prominence in zip(peaks[strong], properties["prominences"][strong]):
             row = rows.min() + int(peak)
