@@ -630,8 +630,9 @@ def test_faint_posterior_bands_are_numbered_too():
 
 
 def test_one_outstanding_band_does_not_hide_the_others():
-    """The bands' noise share is taken of the second clearest band: on medcv's real DX radiograph one band on the
-    right was 4-7 times as prominent as those below it, and with the share of the clearest R5 and R6 were dropped."""
+    """The seed proposal takes the bands' noise share of the second clearest band (``reference_rank=2``): on medcv's
+    real DX radiograph one band on the right was 4-7 times as prominent as those below it, and with the share of the
+    clearest (the segmentation's own band guidance, rank 1) R5 and R6 were dropped."""
     from XrayRibLungReconLib.rib_segmentation import LEVEL_MM, posterior_band_seeds
 
     spacing, shape, midline = 1.0, (260, 200), 100.0
@@ -641,8 +642,9 @@ def test_one_outstanding_band_does_not_hide_the_others():
     detail = np.zeros(shape)
     for k, value in enumerate((1.0, 6.0, 0.9, 1.1)):  # ribs 3-6: rib 4 outstanding (the share of it kept rib 4 only)
         detail = detail + value * np.exp(-0.5 * ((rows - (apex + 5 + k * LEVEL_MM)) / 4.0) ** 2) * np.ones(shape)
-    seeds = posterior_band_seeds(detail, spacing, lung, midline, min_peak_share=0.2)
+    seeds = posterior_band_seeds(detail, spacing, lung, midline, min_peak_share=0.2, reference_rank=2)
     assert {"L3", "L4", "L5", "L6", "R3", "R4", "R5", "R6"} <= set(seeds)
+    assert sorted(posterior_band_seeds(detail, spacing, lung, midline, min_peak_share=0.2)) == ["L4", "R4"]
 
 
 

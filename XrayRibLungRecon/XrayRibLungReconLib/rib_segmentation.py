@@ -1331,11 +1331,10 @@ def _lung_mask_of(pa: np.ndarray, spacing_mm: float) -> np.ndarray:
 
 
 def posterior_band_seeds(detail: np.ndarray, spacing_mm: float, lung: np.ndarray, midline: float,
-                         min_peak_share: float = MIN_PEAK_SHARE) -> dict:
+                         min_peak_share: float = MIN_PEAK_SHARE, reference_rank: int = 1) -> dict:
     """Numbered points on the posterior ribs' bands: ``{'L4': (row, col), ...}`` (see ``propose_rib_seeds``);
-    a band less prominent than ``min_peak_share`` of the second clearest one on its column is taken for noise (on a
-    real DX radiograph, medcv's, one band on the right was 4-7 times as prominent as the bands below it and hid R5
-    and R6)."""
+    a band less prominent than ``min_peak_share`` of the ``reference_rank``-th clearest one on its column (1: the
+    clearest) is taken for noise."""
     from scipy import signal
 
     detail = ndimage.gaussian_filter(detail, 2.5 / spacing_mm)
@@ -1357,9 +1356,9 @@ def posterior_band_seeds(detail: np.ndarray, spacing_mm: float, lung: np.ndarray
         peaks, properties = signal.find_peaks(profile, distance=max(1, int(0.5 * level)), prominence=1e-6)
         if not peaks.size:
             continue
-        prominences = properties["prominences"]
-        clearest = np.sort(prominences)[-2] if prominences.size > 1 else prominences.max()  # one outlier aside
-        strong = prominences >= min_peak_share * clearest  # not noise
+        prominences = np.sort(properties["prominences"])
+        reference = prominences[-min(reference_rank, prominences.size)]
+        strong = properties["prominences"] >= min_peak_share * reference  # not noise
         best = {}
         for peak, prominence in zip(peaks[strong], properties["prominences"][strong]):
             row = rows.min() + int(peak)
@@ -1379,7 +1378,9 @@ def propose_rib_seeds(pa: np.ndarray, spacing_mm: float, lung_mask: np.ndarray |
     numbered by its height below the lung apex, one rib per ``LEVEL_MM``, starting from
     ``APEX_RIB`` (learned from the one reference CT: check the numbers before segmenting). A chest of another
     size or proportions is mapped to the reference's first (``RibSegmentationOptions.normalise_chest``), so the
-    levels are counted in its own rib spacing.
+    levels are counted in its own rib spacing. A band less prominent than ``MIN_PEAK_SHARE`` of the second clearest
+    one is noise: on a real DX radiograph (medcv's) one band on the right was 4-7 times as prominent as those below
+    it, and with the share of the clearest only R4, R7 and R10 were proposed.
     """
     spacing = check_spacing(spacing_mm, "PA pixel spacing")[0]
     options = options or RibSegmentationOptions()
@@ -1395,7 +1396,7 @@ def propose_rib_seeds(pa: np.ndarray, spacing_mm: float, lung_mask: np.ndarray |
     image, spacing_used, lung_used = scale.image(pa), scale.spacing_mm(spacing), scale.image(lung)
     midline = estimate_midline(image, spacing_used, lung_used)
     seeds = scale.points_back(posterior_band_seeds(edge_features(image, spacing_used, options)["detail"],
-                                                   spacing_used, lung_used, midline))
+                                                   spacing_used, lung_used, midline, reference_rank=2))
     if not seeds:
         raise MaskError("no rib found in the lung fields to propose a seed on")
     return seeds
