@@ -974,14 +974,15 @@ def reconstruct_lungs(lung_mask_pa: np.ndarray, interior_points: np.ndarray, fra
         warnings.append("manifold3d is not installed: the Boolean uses VTK (slower, less robust)")
         engine = "vtk"
 
+    side_points = points_by_side(points, fields_middle_r_mm(fields, frame))
     above_mm, below_mm = cage_gaps_mm(points, lung_mask_pa, frame)
     if max(above_mm, below_mm) > GAP_WARNING_MM and options.method == "support":
         warnings.append(f"the rib cage ends {above_mm:.0f} mm below the lung fields' top and {below_mm:.0f} mm above "
                         "their bottom (ribs not found there): the lungs there are bounded by the lung fields and the "
                         "cage's end cross-sections")
     elif options.method == "support":
-        for side, side_points in points_by_side(points, fields_middle_r_mm(fields, frame)).items():
-            above_mm, below_mm = cage_gaps_mm(side_points, fields[side], frame) if len(side_points) else (0.0, 0.0)
+        for side, own_points in side_points.items():
+            above_mm, below_mm = cage_gaps_mm(own_points, fields[side], frame) if len(own_points) else (0.0, 0.0)
             if max(above_mm, below_mm) > GAP_WARNING_MM:
                 warnings.append(f"the rib cage on the {side} ends {above_mm:.0f} mm below the {side} lung field's top "
                                 f"and {below_mm:.0f} mm above its bottom (ribs not found there): that lung is bounded "
@@ -1014,7 +1015,7 @@ def reconstruct_lungs(lung_mask_pa: np.ndarray, interior_points: np.ndarray, fra
         report(0.4, "lung support: rib cage, PA fields" + (", lateral field" if lateral_lung_mask is not None else ""))
         t = time.perf_counter()
         raw = lung_support_meshes(fields, hull, frame, options, lateral_lung_mask, rotation_deg, prior_rotation_deg,
-                                  rib_descent_mm(points), points_by_side(points, fields_middle_r_mm(fields, frame)))
+                                  rib_descent_mm(points), side_points)
         stages["support"] = raw
         timings["support"] = time.perf_counter() - t
 
