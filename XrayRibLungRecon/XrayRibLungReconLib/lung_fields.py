@@ -677,6 +677,11 @@ def check_plausible(image: np.ndarray, labels: np.ndarray, params: LungFieldPara
                         "not a PA chest image, or an inverted one")
 
 
+def _contours_of(labels: np.ndarray, vertex_px: float) -> dict[str, np.ndarray]:
+    """Both lungs' traced contours (``trace_contour``) of ``labels``."""
+    return {side: trace_contour(labels == value, vertex_px) for side, value in (("left", LEFT), ("right", RIGHT))}
+
+
 def _polygons(contours: dict, shape) -> np.ndarray:
     out = np.zeros(shape, np.uint8)
     for side, value in (("left", LEFT), ("right", RIGHT)):
@@ -716,8 +721,7 @@ def segment_lung_fields(radiograph: Radiograph, params: LungFieldParameters | No
     min_rise = params.edge_threshold * spacing
 
     report(0.5, "the paper's discretization and refinement")
-    paper_contours = {side: trace_contour(initial == value, vertex_px) for side, value in (("left", LEFT),
-                                                                                          ("right", RIGHT))}
+    paper_contours = _contours_of(initial, vertex_px)
     stages["paper_discretized"] = _polygons(paper_contours, image.shape) > 0
     paper_length_px = params.paper_profile_length_rbar * rbar_px
     paper_min_rise = params.paper_edge_threshold * spacing
@@ -731,7 +735,7 @@ def segment_lung_fields(radiograph: Radiograph, params: LungFieldParameters | No
         labels = snap_to_edges(image, initial, params.edge_sigma_mm / spacing, params.edge_band_rbar * rbar_px)
         stages["edges"] = labels > 0
     report(0.7, "tracing the contours")
-    contours = {side: trace_contour(labels == value, vertex_px) for side, value in (("left", LEFT), ("right", RIGHT))}
+    contours = _contours_of(labels, vertex_px)
     discretized = _polygons(contours, image.shape)
     stages["discretized"] = discretized > 0
     final = discretized
@@ -744,7 +748,7 @@ def segment_lung_fields(radiograph: Radiograph, params: LungFieldParameters | No
                                         params.ramp_correction, params.apex_extent,
                                         params.border_margin_mm / spacing)
             final[region & (final == 0)] = value
-            contours[side] = trace_contour(final == value, vertex_px)
+        contours = _contours_of(final, vertex_px)
         stages["refined"] = final > 0
     elif params.refine:
         contours = {side: refine_vertices(image, v, lower_inner_vertices(v, side), length_px,
@@ -752,6 +756,7 @@ def segment_lung_fields(radiograph: Radiograph, params: LungFieldParameters | No
         final = _polygons(contours, image.shape)
         stages["refined"] = final > 0
     taken_off = None  # the pixels the superior mediastinum prior takes off: closing does not bring them back
+    outlined = final  # the labels ``contours`` were traced on
     if params.right_mediastinum_mm > 0 or params.left_mediastinum_mm > 0:
         from .lung_field_priors import superior_mediastinum_prior
 
@@ -761,8 +766,6 @@ def segment_lung_fields(radiograph: Radiograph, params: LungFieldParameters | No
                                            params.left_mediastinum_mm, params.mediastinum_extent,
                                            params.mediastinum_evidence, params.left_mediastinum_evidence)
         taken_off = (before_prior > 0) & (final == 0)
-        contours = {side: trace_contour(final == value, vertex_px) for side, value in (("left", LEFT),
-                                                                                       ("right", RIGHT))}
         stages["mediastinum"] = final > 0
     prior_warnings = []
     if (params.notch_closing_mm > 0 or params.apex_convex_mm > 0 or params.costophrenic_recess_mm > 0
@@ -777,16 +780,14 @@ def segment_lung_fields(radiograph: Radiograph, params: LungFieldParameters | No
         final, completed = symmetric_apices(unsmoothed, final, spacing, params.apex_symmetry_mm, MAX_APEX_OFFSET)
         if completed:
             prior_warnings.append(completed)
-        contours = {side: trace_contour(final == value, vertex_px) for side, value in (("left", LEFT),
-                                                                                       ("right", RIGHT))}
         stages["closed"] = final > 0
     filled = fill_holes(final)
     if (filled != final).any():
         final = filled
         last = list(stages)[-1]
         stages[last] = final > 0
-        contours = {side: trace_contour(final == value, vertex_px) for side, value in (("left", LEFT),
-                                                                                       ("right", RIGHT))}
+    if final is not outlined:  # a prior or the hole filling changed the labels: outline them again
+        contours = _contours_of(final, vertex_px)
     check_plausible(image, final, params, rbar_px)
     report(1.0, "lung fields done")
     return LungFieldResult(final, contours, stages, rbar_px, rbar_source,
