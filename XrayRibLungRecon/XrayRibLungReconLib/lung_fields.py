@@ -37,10 +37,10 @@ from scipy import ndimage
 
 from .errors import InputImageError, MaskError, ViewError
 from .geometry import ImageFrame
-from .radiograph import PA, Radiograph, spacing_from_height, uniform_frame
+from .radiograph import CHEST_IMAGE_HEIGHT_MM, PA, Radiograph, spacing_from_height, uniform_frame
 
 TYPICAL_RIB_SPACING_MM = 23.0  # vertical distance between the lateral arcs of consecutive adult ribs
-RIB_SPACINGS_PER_IMAGE_HEIGHT = 16.0  # a PA chest image is about 16 rib spacings high
+RIB_SPACINGS_PER_IMAGE_HEIGHT = CHEST_IMAGE_HEIGHT_MM / TYPICAL_RIB_SPACING_MM  # a PA chest image: about 16
 LEFT, RIGHT = 1, 2  # labels of the patient's left lung (image right) and right lung (image left)
 
 
