@@ -24,17 +24,16 @@ before it saves the file (it would install ``bob.extension`` in a build environm
 import argparse
 import logging
 import os
-import time
 from pathlib import Path
 
 import numpy as np
-from benchmark_real_radiograph import agreement, coarse, jpeg_export, plausibility
+from benchmark_real_radiograph import agreement, coarse, jpeg_export, plausibility, timed_fields
 from PIL import Image
 from scipy import ndimage
 
 from XrayRibLungReconLib import radiograph as radiograph_module
 from XrayRibLungReconLib.errors import ReferenceDataError
-from XrayRibLungReconLib.lung_fields import LEFT, RIGHT, segment_lung_fields
+from XrayRibLungReconLib.lung_fields import LEFT, RIGHT
 from XrayRibLungReconLib.radiograph import PA, Radiograph, load_radiograph
 from XrayRibLungReconLib.reference_ct import cache_dir, fetch_wheel_files
 from XrayRibLungReconLib.scores import dice, pixel_accuracy
@@ -135,13 +134,6 @@ def error_split(labels: np.ndarray, truth_labels: np.ndarray) -> dict[tuple[str,
                     count = np.count_nonzero(wrong & in_half & (third == index))
                     split[(lung, half, name, kind)] = 100.0 * count / area
     return split
-
-
-def timed_fields(radiograph: Radiograph):
-    """The lung fields and their CPU time (s)."""
-    start = time.process_time()
-    result = segment_lung_fields(radiograph)
-    return result, time.process_time() - start
 
 
 def stage_scores(result, truth: np.ndarray) -> dict[str, tuple[float, float]]:

@@ -64,6 +64,7 @@ def agreement(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def timed_fields(radiograph: Radiograph):
+    """The lung fields and their CPU time (s)."""
     start = time.process_time()
     result = segment_lung_fields(radiograph)
     return result, time.process_time() - start
