@@ -23,6 +23,7 @@ from benchmark_real_radiograph import coarse, jpeg_export  # noqa: E402
 
 from XrayRibLungReconLib.lung_fields import LEFT, RIGHT, segment_lung_fields  # noqa: E402
 from XrayRibLungReconLib.radiograph import PA, load_radiograph  # noqa: E402
+from XrayRibLungReconLib.scores import dice  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -64,9 +65,7 @@ def test_bob_padding_does_not_move_the_fields():
     padded_labels = segment_lung_fields(padded).labels
     common = padded_labels[row:row + plain.shape[0], col:col + plain.shape[1]]
     assert np.count_nonzero(common) == np.count_nonzero(padded_labels), "a field reaches into the black band"
-    overlap = 2 * np.count_nonzero((common > 0) & (plain_labels > 0)) / (np.count_nonzero(common)
-                                                                         + np.count_nonzero(plain_labels))
-    assert overlap > 0.95
+    assert dice(common > 0, plain_labels > 0) > 0.95
 
 
 def test_locate_finds_an_offset_and_refuses_a_smaller_image():
