@@ -609,6 +609,28 @@ def test_a_path_off_its_numbered_band_is_refitted_through_it(phantom):
                        options) == (candidate, right)
 
 
+def test_a_seed_below_the_lung_field_is_still_guided_by_its_band(phantom):
+    """A click on a lower rib's arc often lies below the lung field (the arcs run on down the chest wall past the
+    costophrenic angle). Such a seed is on the arc: it gets the path through its numbered band as well as the free
+    one (reference CT at 0.7 mm and +8 deg: without the band, the right ribs 5-8 lay one band too low; rib Dice over
+    11 settings 0.622 -> 0.635)."""
+    from XrayRibLungReconLib.rib_segmentation import _band_row_offset_px, _seed_variants, _trace, edge_features
+
+    image, truth, lung = phantom
+    options = RibSegmentationOptions()
+    features = edge_features(image, SPACING, options)
+    seed = lateral_seeds(truth)["L5"]
+    above = lung.copy()
+    above[int(seed[0]) - 8:] = False  # the lung field ends above the click
+    rows, cols = rib_arc(5, "left")
+    band = (float(rows[np.argmin(np.abs(cols - (MIDLINE + 39)))]), MIDLINE + 39)
+    variants = _seed_variants(features, SPACING, ("left", 5), seed, MIDLINE, above, options, band)
+    assert len(variants) == 2 and variants[0][1] == 0.0 < variants[1][1]  # the banded path, then the free one
+    banded = variants[0][0]
+    path = _trace(banded.problem, banded.nxt, banded.nxt_phase, int(np.argmax(banded.start_value)))
+    assert abs(_band_row_offset_px(path, band, MIDLINE, 1)) <= 2.0 / SPACING
+
+
 def test_faint_posterior_bands_are_numbered_too():
     """``posterior_band_seeds`` with ``min_peak_share`` 0.1 (the segmentation's ``band_min_share``) keeps a band
     15 % as prominent as the clearest one on its column (on the reference CT true posterior bands 0.13-0.18 as

@@ -507,7 +507,8 @@ def _solve_rib(features, spacing_mm, key, seed, midline, centre_row, options, la
 
 def _seed_candidate(features, spacing_mm, key, seed, midline, lung_mask, options, band_point=None) -> _RibCandidate:
     """The polar problem of one seed. A seed near the lung's side (``lateral_arc_share`` of the
-    way from the midline to the lung's side on its row), or on rib 1 (``arc_seed_ribs``), is on the
+    way from the midline to the lung's side on its row), on a row that does not cross its side's lung field (a lower
+    rib's arc, clicked below the costophrenic angle), or on rib 1 (``arc_seed_ribs``), is on the
     lateral arc: the centre is at its height. A seed further in is on the posterior part, above the arc: centres
     down to ``posterior_search_levels`` rib levels lower are tried and the best path kept."""
     variants = _seed_variants(features, spacing_mm, key, seed, midline, lung_mask, options, band_point)
@@ -527,9 +528,9 @@ def _seed_variants(features, spacing_mm, key, seed, midline, lung_mask, options,
     row = int(round(seed[0]))
     cols = np.nonzero(half[max(0, row - band):row + band + 1].any(axis=0))[0]
     all_cols = np.nonzero(half.any(axis=0))[0]
-    if cols.size == 0 or all_cols.size == 0:
+    if all_cols.size == 0:
         return [(_solve_rib(features, spacing_mm, key, seed, midline, seed[0], options), 0.0)]
-    edge_reach = (cols.max() - midline) if sign > 0 else (midline - cols.min())
+    edge_reach = ((cols.max() - midline) if sign > 0 else (midline - cols.min())) if cols.size else 0.0
     lateral_reach = (all_cols.max() - midline) if sign > 0 else (midline - all_cols.min())
     if key[1] <= options.arc_seed_ribs or abs(seed[1] - midline) >= options.lateral_arc_share * edge_reach:
         alone = _solve_rib(features, spacing_mm, key, seed, midline, seed[0], options)
