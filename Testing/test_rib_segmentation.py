@@ -223,10 +223,13 @@ def test_the_anterior_part_is_followed_medially_from_the_arc():
     """The polar path about the medial end cannot follow a nearly horizontal anterior part leaving a
     low arc (its slope limit; without the branch the anterior recall of ribs 3-4 here is 0)."""
     masks, anterior = segmented_anterior_phantom(rib_with_flat_anterior, front_brightness=0.25)
+    limit = RibSegmentationOptions().anterior_end_share * 63.0  # of the arcs' reach (px): the visible rib's end
+    lateral = np.abs(np.arange(SHAPE[1]) - MIDLINE)[None, :] >= limit
     for side in ("left", "right"):
         for number in (3, 4):
             name = f"rib_{side}_{number}"
-            assert (masks[name] & anterior[name]).sum() >= 0.8 * anterior[name].sum(), name
+            visible = anterior[name] & lateral
+            assert (masks[name] & visible).sum() >= 0.8 * visible.sum(), name
 
 
 def test_a_first_rib_seed_is_on_its_arc_whatever_its_share_of_the_lung_width(phantom):
@@ -245,16 +248,15 @@ def test_a_first_rib_seed_is_on_its_arc_whatever_its_share_of_the_lung_width(pha
     assert len(third) > 1 and not any(candidate.on_arc for candidate, _ in third)
 
 
-def test_the_anterior_part_may_leave_the_arc_at_its_lateral_most_point():
-    """A rib whose followed path ends at its lateral-most point (rib 1: the polar path fades there) still
-    gets the anterior part running down and medially from that point."""
-    from XrayRibLungReconLib.rib_segmentation import RibPath, RibSegmentationOptions, _with_anterior, edge_features
+def arc_with_front(front_px=30.0):
+    """A rib 1 phantom whose followed path ends at its lateral-most point (45 px from ``MIDLINE``), with an anterior
+    part running ``front_px`` down (30 deg) and medially from it: (features, path, arc end (row, col), front mask)."""
+    from XrayRibLungReconLib.rib_segmentation import RibPath, RibSegmentationOptions, edge_features
 
     rows, cols = np.mgrid[0:SHAPE[0], 0:SHAPE[1]].astype(float)
-    sign, options = 1, RibSegmentationOptions()
     phi = np.deg2rad(np.arange(-90, 1, 2.0))
     arc_r, arc_c = 60 + 20 * np.sin(phi), MIDLINE + 15 + 30 * np.cos(phi)  # posterior part up to the arc
-    along = np.linspace(0, 30, 60)
+    along = np.linspace(0, front_px, int(2 * front_px))
     front_r, front_c = arc_r[-1] + along * np.sin(np.deg2rad(30)), arc_c[-1] - along * np.cos(np.deg2rad(30))
     image = np.full(SHAPE, 0.3)
     front = np.zeros(SHAPE, bool)
@@ -262,18 +264,46 @@ def test_the_anterior_part_may_leave_the_arc_at_its_lateral_most_point():
         image[(rows - rr) ** 2 + (cols - cc) ** 2 <= 2.5 ** 2] = 0.6
     for rr, cc in zip(front_r[10:], front_c[10:]):
         front |= (rows - rr) ** 2 + (cols - cc) ** 2 <= 1.0
-    features = edge_features(image.astype(np.float32), SPACING, options)
+    features = edge_features(image.astype(np.float32), SPACING, RibSegmentationOptions())
     tangent = np.gradient(np.stack([arc_r, arc_c], 1), axis=0)
     normals = np.stack([tangent[:, 1], -tangent[:, 0]], 1) / np.linalg.norm(tangent, axis=1)[:, None]
     path = RibPath("rib_left_1", arc_r, arc_c, normals, np.full(len(phi), 2.5), np.ones(len(phi)),
                    np.ones(len(phi), bool))
-    out = _with_anterior(path, features, (arc_r[-1], arc_c[-1]), True, SPACING, MIDLINE, sign, options)
+    return features, path, (arc_r[-1], arc_c[-1]), front
+
+
+def test_the_anterior_part_may_leave_the_arc_at_its_lateral_most_point():
+    """A rib whose followed path ends at its lateral-most point (rib 1: the polar path fades there) still
+    gets the anterior part running down and medially from that point."""
+    from XrayRibLungReconLib.rib_segmentation import RibSegmentationOptions, _with_anterior
+
+    features, path, arc_end, front = arc_with_front()
+    out = _with_anterior(path, features, arc_end, True, SPACING, MIDLINE, 1, RibSegmentationOptions())
     assert "anterior_from" in out.meta
     kept = np.round(np.stack([out.rows[out.keep], out.cols[out.keep]], 1)).astype(int)
     reached = np.zeros(SHAPE, bool)
     reached[kept[:, 0], kept[:, 1]] = True
-    assert (np.abs(sign * (out.cols[out.keep] - arc_c[-1])) >= 15).any()  # 30 mm medially of the arc
+    assert (np.abs(out.cols[out.keep] - arc_end[1]) >= 15).any()  # 30 mm medially of the arc
     assert ndimage_dilate(reached, 3)[front].mean() > 0.7
+
+
+def test_the_anterior_part_ends_half_way_to_the_midline():
+    """A bright band running on from the anterior part to 6 px (12 mm) from the midline is not followed past
+    ``anterior_end_share`` (0.5) of the lateral reach: the bony rib ends at the costochondral junction (on the
+    reference CT the branch ran on medially, and the limit raised the rib Dice over 11 settings 0.635 -> 0.644)."""
+    from XrayRibLungReconLib.rib_segmentation import RibSegmentationOptions, _with_anterior
+
+    features, path, arc_end, _ = arc_with_front(front_px=45.0)
+    reach = arc_end[1] - MIDLINE
+    for share, nearest in ((0.5, 0.5 * reach), (0.0, 0.4 * reach)):
+        out = _with_anterior(path, features, arc_end, True, SPACING, MIDLINE, 1,
+                             RibSegmentationOptions(anterior_end_share=share))
+        past = out.keep & (np.arange(len(out.rows)) > out.meta["anterior_from"])
+        assert past.any()
+        if share:
+            assert (out.cols[past] - MIDLINE).min() >= nearest - 1e-9
+        else:
+            assert (out.cols[past] - MIDLINE).min() <= nearest  # without the limit it runs on
 
 
 def ndimage_dilate(mask, iterations):

@@ -56,7 +56,8 @@ around its lateral arc by its two nearly parallel edges:
    It is found as a branch off the arc: dynamic programming over columns running medially
    (``anterior_step_mm``), descending ``anterior_angle_deg`` (from rib ``lower_rib_from`` at least
    ``lower_rib_min_angle_deg``), each step scoring its edge-pair response less ``anterior_bias`` of
-   the posterior part's median per mm (so it ends where the rib fades) and a cost of turning. It
+   the posterior part's median per mm (so it ends where the rib fades) and a cost of turning; it is kept no
+   nearer the midline than ``anterior_end_share`` (half) of the lateral reach (the bony rib's end). It
    leaves the arc at the node that maximises the arc's score down to it plus the branch's, between
    ``junction_above_seed_mm`` above the seed and ``junction_below_seed`` x reach below it (or at the
    lateral-most point itself, where the followed path ends there, as rib 1's does); the
@@ -150,6 +151,10 @@ class RibSegmentationOptions:
     lower_rib_min_angle_deg: float = 25.0  # this steeply (to the costal margin)
     anterior_bias: float = 0.15  # a step scores its response less this share of the posterior part's median
     # (the branch pays it per mm where it crosses a lower rib's mask; at 0.35 faint anterior parts were dropped)
+    anterior_end_share: float = 0.5  # the anterior part ends at least this share of the lateral reach from the
+    #   midline: the bony rib ends at the costochondral junction, the cartilage on to the sternum is not seen; the
+    #   branch ran on medially through faint structures (reference CT: true ends at 0.38-0.65 of the reach; rib Dice
+    #   over 11 settings 0.635 with no limit, 0.641 / 0.644 / 0.645 at 0.45 / 0.5 / 0.55: the middle one kept)
     flat_within_deg: float = 45.0  # a path step this close to the horizontal sees the rib's flat side
     flat_min_half_mm: float = 6.5  # there the mask's half-height is at least this (posterior, anterior parts)
     edge_on_max_half_mm: float = 4.5  # steeper (the lateral arc, seen edge on), at most this (CT: Sr 2.5-6 mm)
@@ -956,6 +961,8 @@ def _with_anterior(path: RibPath, features, seed, on_arc, spacing_mm, midline, s
     halves = ndimage.median_filter(halves, size=window, mode="nearest")
     out = _with_nodes(path, best_i, rows[1:], cols[1:], normals[1:], halves[1:], responses[1:])
     out.meta["anterior_from"] = best_i
+    past_junction = np.arange(len(out.rows)) > best_i
+    out.keep &= ~(past_junction & (sign * (out.cols - midline) < options.anterior_end_share * reach))
     return out
 
 
