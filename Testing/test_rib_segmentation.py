@@ -248,6 +248,28 @@ def test_a_first_rib_seed_is_on_its_arc_whatever_its_share_of_the_lung_width(pha
     assert len(third) > 1 and not any(candidate.on_arc for candidate, _ in third)
 
 
+def test_a_posterior_click_near_the_apex_is_not_taken_for_an_arc_click(phantom):
+    """Near the apex the lung is narrow: on its own row a click on rib 3's posterior part lies near the lung's side.
+    The side is taken down to ``lung_side_below_mm`` below the click, where the lung has widened, so the click is on
+    the posterior part (centres tried below it); a rib 2 click there is on the arc (``arc_seed_ribs``). Taken for an
+    arc click, rib 3-4's path turned back after a few mm (reference CT, clicks on the posterior parts: rib Dice
+    0.52 -> 0.59 on 6 settings, clicks on the arcs unchanged)."""
+    from dataclasses import replace
+
+    from XrayRibLungReconLib.rib_segmentation import _seed_variants, edge_features
+
+    image, _, lung = phantom
+    options = RibSegmentationOptions()
+    features = edge_features(image, SPACING, options)
+    seed = (28.0, MIDLINE + 48.0)  # 8 px below the apex: 86 % of the way to the lung's side on this row
+    third = _seed_variants(features, SPACING, ("left", 3), seed, MIDLINE, lung, options)
+    assert len(third) > 1 and not any(candidate.on_arc for candidate, _ in third)
+    own_row = _seed_variants(features, SPACING, ("left", 3), seed, MIDLINE, lung, replace(options, lung_side_below_mm=0))
+    assert len(own_row) == 1 and own_row[0][0].on_arc
+    second = _seed_variants(features, SPACING, ("left", 2), seed, MIDLINE, lung, options)
+    assert len(second) == 1 and second[0][0].on_arc
+
+
 def arc_with_front(front_px=30.0):
     """A rib 1 phantom whose followed path ends at its lateral-most point (45 px from ``MIDLINE``), with an anterior
     part running ``front_px`` down (30 deg) and medially from it: (features, path, arc end (row, col), front mask)."""

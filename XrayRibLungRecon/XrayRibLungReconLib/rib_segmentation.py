@@ -25,12 +25,13 @@ around its lateral arc by its two nearly parallel edges:
    rib ``lower_arc_from`` (9) on it may run ``lower_arc_below_seed_deg`` (25) below the seed: the
    lower ribs' arcs run on down and out along the chest wall, which widens below, and a click where
    the rib is clear of its neighbours lies up to 20-40 mm above the arc's lateral-most point.
-   Steps are limited in slope and penalised by it. A seed well inside the lung
-   (on the posterior part) gets centres tried down to two rib levels below it; not a seed on
-   rib 1 (``arc_seed_ribs``): in PA rib 1 is all arc (its posterior part lies above the lung
-   apex, behind the clavicle), and the lung widens fast below the apex, so a click on its arc
-   lies well inside the lung's width, and taken for a posterior seed the path ran on out along
-   rib 2's arc.
+   Steps are limited in slope and penalised by it. A seed well inside the lung (on the posterior
+   part; the lung's side taken down to ``lung_side_below_mm`` below the seed, as the lung widens
+   fast below the apex) gets centres tried down to two rib levels below it; not a seed on
+   ribs 1-2 (``arc_seed_ribs``): in PA rib 1 is all arc (its posterior part lies above the lung
+   apex, behind the clavicle) and rib 2 nearly, and the lung widens fast below the apex, so a click
+   on its arc lies well inside the lung's width, and taken for a posterior seed the path ran on out
+   along rib 2's arc.
 3. **Ribs of one side together** (``joint_fit``): the ribs of a side are an ordered family.
    Every rib's polar problem gives one best path per medial-end radius; the paths of all the
    side's ribs are chosen together by dynamic programming over the ribs in order, so that
@@ -130,7 +131,14 @@ class RibSegmentationOptions:
     height_smoothing: int = 7  # median window (path steps) of the half-height along the rib
     recentre: bool = False  # a second pass about the lateral arc found by the first
     lateral_arc_share: float = 0.75  # a seed this far out toward the lung's side (at its row) is on the arc
-    arc_seed_ribs: int = 1  # a seed on ribs 1..this is on the arc whatever its share (rib 1: all arc in PA)
+    arc_seed_ribs: int = 2  # a seed on ribs 1..this is on the arc whatever its share (rib 1 is all arc in PA, rib 2
+    #   nearly: both lie about the narrow apex; at 1 a rib-2 arc click at 0.7 mm -5 deg was taken for a posterior one)
+    lung_side_below_mm: float = 35.0  # the lung's side for ``lateral_arc_share``: its outermost column over the rows
+    #   from 5 mm above the seed to this far below it. Below the apex the lung widens fast, and on its own row a click
+    #   on rib 3-4's posterior part lay near the narrow apex's side: taken for an arc click, its path turned back
+    #   after a few mm. Rib Dice on 6 settings, clicks on the posterior parts half way out / at each true mask's
+    #   deepest point / on the arcs: 0.520 / 0.502 / 0.632 with the seed's own rows (and arc_seed_ribs 1), 0.590 /
+    #   0.563 / 0.632 at 35 mm, 0.590 / 0.555 / 0.632 at 46 mm
     posterior_search_levels: float = 2.0  # how far below a posterior seed the lateral arc is sought
     use_posterior_bands: bool = True  # with a lung mask, also pass through the rib's numbered posterior band
     band_score_loss: float = 0.15  # unless that lowers the path's score by more than this share
@@ -512,9 +520,9 @@ def _solve_rib(features, spacing_mm, key, seed, midline, centre_row, options, la
 
 def _seed_candidate(features, spacing_mm, key, seed, midline, lung_mask, options, band_point=None) -> _RibCandidate:
     """The polar problem of one seed. A seed near the lung's side (``lateral_arc_share`` of the
-    way from the midline to the lung's side on its row), on a row that does not cross its side's lung field (a lower
-    rib's arc, clicked below the costophrenic angle), or on rib 1 (``arc_seed_ribs``), is on the
-    lateral arc: the centre is at its height. A seed further in is on the posterior part, above the arc: centres
+    way from the midline to the lung's side about its row, ``lung_side_below_mm``), on a row that does not cross its
+    side's lung field (a lower rib's arc, clicked below the costophrenic angle), or on rib 1 or 2 (``arc_seed_ribs``),
+    is on the lateral arc: the centre is at its height. A seed further in is on the posterior part, above the arc: centres
     down to ``posterior_search_levels`` rib levels lower are tried and the best path kept."""
     variants = _seed_variants(features, spacing_mm, key, seed, midline, lung_mask, options, band_point)
     return max(variants, key=lambda variant: float(np.max(variant[0].start_value)) - variant[1])[0]
@@ -531,7 +539,8 @@ def _seed_variants(features, spacing_mm, key, seed, midline, lung_mask, options,
     half = lung_mask & ((np.arange(lung_mask.shape[1])[None, :] - midline) * sign > 0)
     band = max(1, int(round(5.0 / spacing_mm)))
     row = int(round(seed[0]))
-    cols = np.nonzero(half[max(0, row - band):row + band + 1].any(axis=0))[0]
+    below = max(band, int(round(options.lung_side_below_mm / spacing_mm)))
+    cols = np.nonzero(half[max(0, row - band):row + below + 1].any(axis=0))[0]
     all_cols = np.nonzero(half.any(axis=0))[0]
     if all_cols.size == 0:
         return [(_solve_rib(features, spacing_mm, key, seed, midline, seed[0], options), 0.0)]
