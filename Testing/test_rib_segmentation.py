@@ -264,7 +264,8 @@ def test_a_posterior_click_near_the_apex_is_not_taken_for_an_arc_click(phantom):
     seed = (28.0, MIDLINE + 48.0)  # 8 px below the apex: 86 % of the way to the lung's side on this row
     third = _seed_variants(features, SPACING, ("left", 3), seed, MIDLINE, lung, options)
     assert len(third) > 1 and not any(candidate.on_arc for candidate, _ in third)
-    own_row = _seed_variants(features, SPACING, ("left", 3), seed, MIDLINE, lung, replace(options, lung_side_below_mm=0))
+    own_row = _seed_variants(features, SPACING, ("left", 3), seed, MIDLINE, lung,
+                             replace(options, lung_side_below_mm=0))
     assert len(own_row) == 1 and own_row[0][0].on_arc
     second = _seed_variants(features, SPACING, ("left", 2), seed, MIDLINE, lung, options)
     assert len(second) == 1 and second[0][0].on_arc

@@ -522,8 +522,8 @@ def _seed_candidate(features, spacing_mm, key, seed, midline, lung_mask, options
     """The polar problem of one seed. A seed near the lung's side (``lateral_arc_share`` of the
     way from the midline to the lung's side about its row, ``lung_side_below_mm``), on a row that does not cross its
     side's lung field (a lower rib's arc, clicked below the costophrenic angle), or on rib 1 or 2 (``arc_seed_ribs``),
-    is on the lateral arc: the centre is at its height. A seed further in is on the posterior part, above the arc: centres
-    down to ``posterior_search_levels`` rib levels lower are tried and the best path kept."""
+    is on the lateral arc: the centre is at its height. A seed further in is on the posterior part, above the arc:
+    centres down to ``posterior_search_levels`` rib levels lower are tried and the best path kept."""
     variants = _seed_variants(features, spacing_mm, key, seed, midline, lung_mask, options, band_point)
     return max(variants, key=lambda variant: float(np.max(variant[0].start_value)) - variant[1])[0]
 
