@@ -130,7 +130,7 @@ class RibSegmentationOptions:
     max_anterior_drop: float = 0.5  # and at most this far below the lateral arc, in units of lateral reach
     height_smoothing: int = 7  # median window (path steps) of the half-height along the rib
     recentre: bool = False  # a second pass about the lateral arc found by the first
-    lateral_arc_share: float = 0.75  # a seed this far out toward the lung's side (at its row) is on the arc
+    lateral_arc_share: float = 0.75  # a seed this far out toward the lung's side (about its row) is on the arc
     arc_seed_ribs: int = 2  # a seed on ribs 1..this is on the arc whatever its share (rib 1 is all arc in PA, rib 2
     #   nearly: both lie about the narrow apex; at 1 a rib-2 arc click at 0.7 mm -5 deg was taken for a posterior one)
     lung_side_below_mm: float = 35.0  # the lung's side for ``lateral_arc_share``: its outermost column over the rows
