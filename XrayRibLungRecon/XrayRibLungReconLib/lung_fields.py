@@ -37,10 +37,15 @@ from scipy import ndimage
 
 from .errors import InputImageError, MaskError, ViewError
 from .geometry import ImageFrame
-from .radiograph import CHEST_IMAGE_HEIGHT_MM, PA, Radiograph, spacing_from_height, uniform_frame
+from .radiograph import (
+    PA,
+    RIB_SPACINGS_PER_IMAGE_HEIGHT,
+    TYPICAL_RIB_SPACING_MM,
+    Radiograph,
+    spacing_from_height,
+    uniform_frame,
+)
 
-TYPICAL_RIB_SPACING_MM = 23.0  # vertical distance between the lateral arcs of consecutive adult ribs
-RIB_SPACINGS_PER_IMAGE_HEIGHT = CHEST_IMAGE_HEIGHT_MM / TYPICAL_RIB_SPACING_MM  # a PA chest image: about 16
 LEFT, RIGHT = 1, 2  # labels of the patient's left lung (image right) and right lung (image left)
 
 
@@ -677,7 +682,7 @@ def check_plausible(image: np.ndarray, labels: np.ndarray, params: LungFieldPara
                         "not a PA chest image, or an inverted one")
 
 
-def _contours_of(labels: np.ndarray, vertex_px: float) -> dict[str, np.ndarray]:
+def trace_lung_contours(labels: np.ndarray, vertex_px: float) -> dict[str, np.ndarray]:
     """Both lungs' traced contours (``trace_contour``) of ``labels``."""
     return {side: trace_contour(labels == value, vertex_px) for side, value in (("left", LEFT), ("right", RIGHT))}
 
@@ -721,7 +726,7 @@ def segment_lung_fields(radiograph: Radiograph, params: LungFieldParameters | No
     min_rise = params.edge_threshold * spacing
 
     report(0.5, "the paper's discretization and refinement")
-    paper_contours = _contours_of(initial, vertex_px)
+    paper_contours = trace_lung_contours(initial, vertex_px)
     stages["paper_discretized"] = _polygons(paper_contours, image.shape) > 0
     paper_length_px = params.paper_profile_length_rbar * rbar_px
     paper_min_rise = params.paper_edge_threshold * spacing
@@ -735,7 +740,7 @@ def segment_lung_fields(radiograph: Radiograph, params: LungFieldParameters | No
         labels = snap_to_edges(image, initial, params.edge_sigma_mm / spacing, params.edge_band_rbar * rbar_px)
         stages["edges"] = labels > 0
     report(0.7, "tracing the contours")
-    contours = _contours_of(labels, vertex_px)
+    contours = trace_lung_contours(labels, vertex_px)
     discretized = _polygons(contours, image.shape)
     stages["discretized"] = discretized > 0
     final = discretized
@@ -748,7 +753,7 @@ def segment_lung_fields(radiograph: Radiograph, params: LungFieldParameters | No
                                         params.ramp_correction, params.apex_extent,
                                         params.border_margin_mm / spacing)
             final[region & (final == 0)] = value
-        contours = _contours_of(final, vertex_px)
+        contours = trace_lung_contours(final, vertex_px)
         stages["refined"] = final > 0
     elif params.refine:
         contours = {side: refine_vertices(image, v, lower_inner_vertices(v, side), length_px,
@@ -787,7 +792,7 @@ def segment_lung_fields(radiograph: Radiograph, params: LungFieldParameters | No
         last = list(stages)[-1]
         stages[last] = final > 0
     if final is not outlined:  # a prior or the hole filling changed the labels: outline them again
-        contours = _contours_of(final, vertex_px)
+        contours = trace_lung_contours(final, vertex_px)
     check_plausible(image, final, params, rbar_px)
     report(1.0, "lung fields done")
     return LungFieldResult(final, contours, stages, rbar_px, rbar_source,

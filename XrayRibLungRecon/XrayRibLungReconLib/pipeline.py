@@ -151,16 +151,16 @@ def points_on_frame(path, original: Radiograph, frame: ImageFrame, view: str) ->
 # --- stages ----------------------------------------------------------------------------------
 
 def stage_lung_fields(result: Reconstruction, inputs: ReconstructionInputs, original_pa: Radiograph, progress):
-    from .lung_fields import LungFieldParameters, segment_lung_fields, trace_contour
+    from .lung_fields import TYPICAL_RIB_SPACING_MM, LungFieldParameters, segment_lung_fields, trace_lung_contours
     from .radiograph import load_mask_png
 
     if inputs.lung_mask_pa:
         mask = mask_on_frame(load_mask_png(inputs.lung_mask_pa), original_pa, result.frame,
                              f"lung mask {inputs.lung_mask_pa}")
         result.lung_labels = split_lungs(mask)
-        vertex_px = 0.5 * 23.0 / result.frame.spacing_mm  # half a typical rib spacing, as the segmentation does
-        result.lung_contours_px = {side: trace_contour(result.lung_labels == value, vertex_px)
-                                   for side, value in (("left", 1), ("right", 2))}
+        vertex_px = (LungFieldParameters().vertex_spacing_rbar * TYPICAL_RIB_SPACING_MM
+                     / result.frame.spacing_mm)  # as the segmentation does before ribs are known
+        result.lung_contours_px = trace_lung_contours(result.lung_labels, vertex_px)
         result.sources["lung fields"] = GIVEN
         return
     fields = segment_lung_fields(result.pa, LungFieldParameters(), progress)

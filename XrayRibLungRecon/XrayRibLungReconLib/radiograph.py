@@ -27,7 +27,9 @@ LATERAL = "lateral"
 VIEWS = (PA, LATERAL)
 MIN_SIZE_PX = 64
 DEFAULT_SPACING_MM = 1.0  # an image without spacing gets this, with a warning (geometry.md)
-CHEST_IMAGE_HEIGHT_MM = 16 * 23.0  # a chest radiograph is about 16 adult rib spacings (23 mm) high (35-43 cm detectors)
+TYPICAL_RIB_SPACING_MM = 23.0  # vertical distance between the lateral arcs of consecutive adult ribs
+RIB_SPACINGS_PER_IMAGE_HEIGHT = 16.0  # a PA chest image is about 16 rib spacings high (35-43 cm detectors)
+CHEST_IMAGE_HEIGHT_MM = RIB_SPACINGS_PER_IMAGE_HEIGHT * TYPICAL_RIB_SPACING_MM
 
 RASTER_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
 DICOM_SUFFIXES = (".dcm", ".dicom", ".ima", "")
